@@ -1,0 +1,170 @@
+"""Batched episodes: reset, one keyframe step, and expert demonstrations (vmap over envs).
+
+Everything here is written for one environment and vmapped late. The world's MJX model is
+closed over as a constant (XLA folds the static model into the program; passing it as an
+argument was 40x slower on the CPU, see DESIGN.md), and the per-env fields an episode changes
+(fixed bodies' positions) are swapped in with `Model.replace`.
+
+A demonstration records, before each keyframe k: the four cameras' RGB-D and parameters,
+proprioception (gripper open, the two finger widths, k) and the action (keyframe k); and along
+every executed motion, wrist-camera frames with the end-effector's 3D position every
+`record_every` substeps (the dynamic-view stream pretrains on these).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from cpjax.sim import camera, control, scene
+from cpjax.sim.tasks import base
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static options of batched rollouts."""
+
+    control: control.ControlConfig = control.ControlConfig(record_every=25)
+    render: bool = True  # cameras at every keyframe (off: physics-only benchmarks)
+    record_wrist: bool = True  # wrist frames along motions (needs control.record_every > 0)
+    shadows: bool = False
+
+
+class EnvState(NamedTuple):
+    """One environment between keyframes."""
+
+    d: mjx.Data
+    ep: base.Episode
+    k: jax.Array  # int32, keyframes executed so far
+    failed: jax.Array  # bool, an action failed (unreachable pose, bad input)
+    reason: jax.Array  # int32, the first failure's control.REASONS code
+
+
+class Observation(NamedTuple):
+    """What the policy sees before a keyframe. Images [4, H, W, ...] in CAMERA_NAMES order."""
+
+    rgb: jax.Array  # uint8 [4, H, W, 3]
+    depth: jax.Array  # float32 [4, H, W], metres, z along the optical axis, 0 = no hit
+    intrinsics: jax.Array  # [4, 3, 3]
+    cam2world: jax.Array  # [4, 4, 4], OpenCV
+    proprio: jax.Array  # [4]: gripper open, finger widths (2), keyframe index
+
+
+class WristFrames(NamedTuple):
+    """Wrist-camera frames along a motion, [T, ...]."""
+
+    rgb: jax.Array  # uint8 [T, H, W, 3]
+    depth: jax.Array  # float32 [T, H, W]
+    cam2world: jax.Array  # [T, 4, 4]
+    ee_pos: jax.Array  # [T, 3] tool centre point, world frame
+
+
+def env_model(world: scene.World, ep: base.Episode) -> mjx.Model:
+    """The world's model with this episode's per-env fields."""
+    return world.mjx_model.replace(body_pos=ep.body_pos)
+
+
+def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array) -> EnvState:
+    """Sample an episode and settle it: arm at home, gripper open, objects placed."""
+    qpos, ep = task.sample(world, key, variation)
+    m = env_model(world, ep)
+    d = mjx.make_data(world.mjx_model, impl="jax")
+    ctrl = jnp.zeros(world.mj_model.nu).at[:7].set(qpos[world.arm_qadr]).at[7:9].set(qpos[world.finger_qadr])
+    d = d.replace(qpos=qpos, ctrl=ctrl)
+    d = mjx.forward(m, d)
+    return EnvState(d, ep, jnp.int32(0), jnp.bool_(False), jnp.int32(control.OK))
+
+
+def observe(world: scene.World, st: EnvState, cfg: RolloutConfig) -> Observation:
+    """Render the four cameras and read proprioception."""
+    d = st.d
+    fingers = d.qpos[world.finger_qadr]
+    n_arm = len(world.arm_qadr)
+    grip_open = (d.ctrl[n_arm] > 0.5 * 0.04).astype(jnp.float32)
+    proprio = jnp.concatenate([grip_open[None], fingers, st.k.astype(jnp.float32)[None]])
+    if cfg.render:
+        fr = camera.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
+        return Observation(fr.rgb, fr.depth, fr.K, fr.cam2world, proprio)
+    k, c2w = camera.camera_poses(world, d)
+    s = world.cfg.image_size
+    return Observation(jnp.zeros((4, s, s, 3), jnp.uint8), jnp.zeros((4, s, s)), k, c2w, proprio)
+
+
+def _wrist_observer(world: scene.World, ep: base.Episode, rb: control.Robot, cfg: RolloutConfig):
+    wrist = (scene.CAMERA_NAMES.index("wrist"),)
+
+    def obs(d):
+        fr = camera.render(world, d, ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
+        return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], control.tcp_pose(d, rb)[0])
+
+    return obs if (cfg.record_wrist and cfg.control.record_every > 0) else None
+
+
+def step(world: scene.World, task: base.Task, st: EnvState, action: jax.Array, cfg: RolloutConfig):
+    """Execute one keypose action (9,). Returns (state, ExecInfo)."""
+    m = env_model(world, st.ep)
+    rb = control.robot_of(world.mjx_model)
+    d, info = control.execute(m, st.d, action, rb, cfg.control, _wrist_observer(world, st.ep, rb, cfg))
+    ep = task.update(world, d, st.ep)
+    failed = st.failed | ~info.ok
+    reason = jnp.where(st.failed, st.reason, info.reason)
+    return EnvState(d, ep, st.k + 1, failed, reason), info
+
+
+class Demo(NamedTuple):
+    """One expert demonstration (leading axes: K keyframes, then T recorded substeps)."""
+
+    obs: Observation  # [K, ...]
+    action: jax.Array  # [K, 9]
+    n_keyframes: jax.Array  # int32
+    wrist: WristFrames | None  # [K, T, ...]
+    success: jax.Array  # bool
+    failed: jax.Array  # bool
+    reason: jax.Array  # int32
+    variation: jax.Array  # int32
+
+
+def demo(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array, cfg: RolloutConfig) -> Demo:
+    """Run the task's expert in one environment and record it (vmap this)."""
+    st = reset(world, task, key, variation)
+    keyframes, n = task.expert(world, st.d, st.ep)
+
+    def body(st, action):
+        ob = observe(world, st, cfg)
+        st, info = step(world, task, st, action, cfg)
+        return st, (ob, info.frames)
+
+    st, (obs, wrist) = jax.lax.scan(body, st, keyframes)
+    ok = task.success(world, st.d, st.ep) & ~st.failed
+    return Demo(obs, keyframes, n, wrist, ok, st.failed, st.reason, st.ep.variation)
+
+
+def batched(fn):
+    """Map a one-environment function over a leading batch axis: vmap on accelerators,
+    `lax.map` (a loop) on the CPU, where XLA runs vmapped MJX far slower than a loop over
+    environments (measured: 6-block scene, 4 envs, 227 s vmapped vs about 4 s looped)."""
+    if jax.default_backend() == "cpu":
+        return lambda *args: jax.lax.map(lambda a: fn(*a), args)
+    return jax.vmap(fn)
+
+
+@functools.lru_cache(maxsize=None)
+def demo_fn(world: scene.World, task: base.Task, cfg: RolloutConfig):
+    """Jitted, batched `demo`: (keys [B, 2], variations [B]) -> Demo with leading axis B."""
+    return jax.jit(batched(lambda k, v: demo(world, task, k, v, cfg)))
+
+
+def sample_variations(key: jax.Array, task: base.Task, n: int) -> jax.Array:
+    """Uniformly drawn variations [n] (int32)."""
+    return jax.random.randint(key, (n,), 0, task.n_variations).astype(jnp.int32)
+
+
+def to_numpy(tree) -> dict:
+    """Device arrays to host NumPy (leaves only; None stays None)."""
+    return jax.tree.map(np.asarray, tree)
