@@ -1,0 +1,28 @@
+"""Pure loss functions: action cross-entropies, SmoothAP and L_cgc, saliency KL."""
+
+from cpjax.losses.action import (
+    NUM_ROT_BINS,
+    ActionLogits,
+    ActionTargets,
+    action_loss,
+    class_cross_entropy,
+    gaussian_heatmap,
+    soft_cross_entropy,
+)
+from cpjax.losses.saliency import normalize_maps, saliency_kl
+from cpjax.losses.smoothap import APResult, cgc_loss, smooth_ap
+
+__all__ = [
+    "NUM_ROT_BINS",
+    "APResult",
+    "ActionLogits",
+    "ActionTargets",
+    "action_loss",
+    "cgc_loss",
+    "class_cross_entropy",
+    "gaussian_heatmap",
+    "normalize_maps",
+    "saliency_kl",
+    "smooth_ap",
+    "soft_cross_entropy",
+]
