@@ -5,8 +5,12 @@ opens or closes the gripper. Here that is a deterministic, jitted executor:
 
   1. damped-least-squares IK for the keypose (and, when `ignore_collision == 0`, for a pre-pose
      `pre_pose_dist` behind it along the gripper's approach axis), from two seeds;
-  2. a smooth joint-space path current -> pre-pose -> pose over a fixed number of substeps
-     (`lax.scan` over `mjx.step`, position actuators tracking the path), then settle steps;
+  2. a smooth path over a fixed number of substeps (`lax.scan` over `mjx.step`, position
+     actuators tracking it), then settle steps. With `ignore_collision == 0` the tool moves
+     on an upward-bowed line to the pre-pose (clearing what stands between, the role of
+     RLBench's collision-aware planner) and then in a straight line to the pose; with
+     `ignore_collision == 1` it moves in a straight line from where it is (pushes, lifts,
+     presses). Straight lines pass through `n_via` IK via points, joint-linear between them;
   3. the gripper opens or closes, with settle steps. Closing on a graspable object attaches it
      to the hand through a weld equality (RLBench's gripper does the same instead of relying
      on friction); opening releases it.
@@ -55,6 +59,9 @@ class ControlConfig:
     pos_tol: float = 0.01  # m
     rot_tol: float = 0.1  # rad
     record_every: int = 0  # > 0: call `observe` every that many substeps
+    n_via: int = 6  # straight-line moves pass through this many IK via points
+    arc_height: float = 0.06  # free moves to a pre-pose bow up by this much mid-way (m)
+    via_iters: int = 12  # IK iterations a via point (warm-started from the previous one)
 
     @property
     def arm_steps(self) -> int:
@@ -169,6 +176,45 @@ def ik_best(rb: Robot, pos, quat, q_now, cfg: ControlConfig):
     return qs[i], pe[i], re[i], good[i]
 
 
+def _slerp(a: jax.Array, b: jax.Array, t: jax.Array) -> jax.Array:
+    """Shortest-arc spherical interpolation between unit quaternions."""
+    b = b * jnp.where(jnp.sum(a * b) < 0, -1.0, 1.0)
+    dot = jnp.clip(jnp.sum(a * b), -1.0, 1.0)
+    theta = jnp.arccos(dot)
+    small = theta < 1e-4
+    st = jnp.where(small, 1.0, jnp.sin(theta))
+    wa = jnp.where(small, 1.0 - t, jnp.sin((1.0 - t) * theta) / st)
+    wb = jnp.where(small, t, jnp.sin(t * theta) / st)
+    return geo.normalize(wa * a + wb * b)
+
+
+def line_vias(rb: Robot, p0, q0, p1, q1, q_seed, q_end, cfg: ControlConfig, bow: float = 0.0) -> jax.Array:
+    """Joint via points (n_via + 1, 7) of a straight tool path (p0, q0) -> (p1, q1),
+    optionally bowed up by `bow` metres at its middle (a parabola in z).
+
+    Row 0 is q_seed (the start), the last row q_end (the separately checked goal); between,
+    IK of evenly spaced poses on the line, each warm-started from the one before.
+    """
+    via_cfg = dataclasses.replace(cfg, ik_iters=cfg.via_iters)
+    ts = jnp.arange(1, cfg.n_via) / cfg.n_via
+
+    def body(q, t):
+        lift = jnp.array([0.0, 0.0, bow * 4.0 * t * (1.0 - t)])
+        q, _, _ = ik(rb, p0 + t * (p1 - p0) + lift, _slerp(q0, q1, t), q, via_cfg)
+        return q, q
+
+    _, mid = jax.lax.scan(body, q_seed, ts)
+    return jnp.concatenate([q_seed[None], mid, q_end[None]])
+
+
+def _along(vias: jax.Array, s: jax.Array) -> jax.Array:
+    """Piecewise-linear joint path through via rows at parameter s in [0, 1]."""
+    n = vias.shape[0] - 1
+    x = jnp.clip(s, 0.0, 1.0) * n
+    i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, n - 1)
+    return vias[i] + (x - i) * (vias[i + 1] - vias[i])
+
+
 # --- physics -----------------------------------------------------------------------------------
 
 
@@ -273,12 +319,23 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
     q0 = d.qpos[rb.arm_qadr]
     q_goal, pe, re, ok_goal = ik_best(rb, pos, quat, q0, cfg)
     approach = geo.quat_rotate(quat, jnp.array([0.0, 0.0, 1.0]))
-    q_pre, _, _, ok_pre = ik_best(rb, pos - cfg.pre_pose_dist * approach, quat, q_goal, cfg)
+    pre = pos - cfg.pre_pose_dist * approach
+    q_pre, _, _, ok_pre = ik_best(rb, pre, quat, q_goal, cfg)
     ok_pre = ok_pre | ignore_col
     ok = finite & ok_goal & ok_pre
     reason = jnp.where(~finite, BAD_INPUT, jnp.where(~ok_goal, UNREACHABLE, jnp.where(~ok_pre, PRE_POSE_UNREACHABLE, OK)))
     q_goal = jnp.where(ok, q_goal, q0)
-    q_way = jnp.where(ignore_col | ~ok, q_goal, q_pre)
+
+    # Via tables of the two path segments (see the module docstring).
+    p_now, r_now = robot.fk(q0, rb.base_pos)
+    n = cfg.n_via + 1
+    line_now = line_vias(rb, p_now, geo.mat_to_quat(r_now), pos, quat, q0, q_goal, cfg)
+    line_pre = line_vias(rb, pre, quat, pos, quat, q_pre, q_goal, cfg)
+    to_pre = line_vias(rb, p_now, geo.mat_to_quat(r_now), pre, quat, q0, q_pre, cfg, cfg.arc_height)
+    vias_a = jnp.where(ignore_col, line_now, to_pre)
+    vias_b = jnp.where(ignore_col, jnp.broadcast_to(q_goal, (n, 7)), line_pre)
+    hold = jnp.broadcast_to(q0, (n, 7))
+    vias_a, vias_b = jnp.where(ok, vias_a, hold), jnp.where(ok, vias_b, hold)
 
     fingers_now = d.ctrl[rb.arm_qadr.size:rb.arm_qadr.size + 2]
     n_arm = rb.arm_qadr.size
@@ -286,15 +343,14 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
     def arm_ctrl(q):
         return d.ctrl.at[:n_arm].set(q).at[n_arm:n_arm + 2].set(fingers_now)
 
-    # Phases 1-3: move to the way point, approach the pose, settle; one scan with a
-    # piecewise path so the compiled graph holds a single physics loop.
+    # Phases 1-3: segment a, segment b, settle; one scan with a piecewise path so the
+    # compiled graph holds a single physics loop.
     t_move, t_app = cfg.move_steps, cfg.approach_steps
 
     def path(k):
-        s1 = _smooth((k + 1) / t_move)
-        s2 = _smooth((k + 1 - t_move) / t_app)
-        q = jnp.where(k < t_move, q0 + s1 * (q_way - q0), q_way + s2 * (q_goal - q_way))
-        return arm_ctrl(q)
+        qa = _along(vias_a, _smooth((k + 1) / t_move))
+        qb = _along(vias_b, _smooth((k + 1 - t_move) / t_app))
+        return arm_ctrl(jnp.where(k < t_move, qa, qb))
 
     d, obs_arm = _run_phase(m, d, rb, path, cfg.arm_steps, cfg, observe, 0)
 

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from cpjax.sim.tasks.base import Task
-#from cpjax.sim.tasks.push_buttons import PushButtons
-#from cpjax.sim.tasks.slide_block import SlideBlockToColorTarget
+from cpjax.sim.tasks.push_buttons import PushButtons
+from cpjax.sim.tasks.slide_block import SlideBlockToColorTarget
 from cpjax.sim.tasks.stack_blocks import StackBlocks
 
-TASKS: dict[str, Task] = {t.name: t for t in (StackBlocks(),)}
+TASKS: dict[str, Task] = {t.name: t for t in (PushButtons(), SlideBlockToColorTarget(), StackBlocks())}
 ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_target",
            "stack blocks": "stack_blocks"}
 

@@ -42,7 +42,7 @@ COLOUR_RGBA = np.array([(*c, 1.0) for _, c in PALETTE], np.float32)  # (20, 4)
 
 # Where tasks put objects on the table: reachable, inside the scene bounds, in front of the
 # robot (x forward, y left), metres.
-WORKSPACE = ((0.0, 0.4), (-0.3, 0.3))
+WORKSPACE = ((0.0, 0.36), (-0.28, 0.28))
 
 
 class Episode(NamedTuple):
@@ -109,7 +109,7 @@ def _world(task: Task, cfg: scene.SceneConfig) -> scene.World:
 
 def slots(key: jax.Array, n: int, grid=(4, 5), region=WORKSPACE, jitter: float = 0.015) -> jax.Array:
     """n distinct table positions (n, 2): cells of a grid over `region`, drawn without
-    replacement, jittered. Cells are >= 0.1 m apart, so objects never start overlapping."""
+    replacement, jittered. Cells are >= 0.12 m apart, so objects never start overlapping."""
     (x0, x1), (y0, y1) = region
     gx, gy = grid
     xs = np.linspace(x0, x1, gx)
