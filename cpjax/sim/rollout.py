@@ -168,3 +168,28 @@ def sample_variations(key: jax.Array, task: base.Task, n: int) -> jax.Array:
 def to_numpy(tree) -> dict:
     """Device arrays to host NumPy (leaves only; None stays None)."""
     return jax.tree.map(np.asarray, tree)
+
+
+def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int = 5, shadows: bool = False):
+    """Front and wrist frames (T, 2, H, W, 3) of the expert's episode from state `st`, one
+    every `every` substeps, and whether it succeeded. Host-side convenience for the CLI."""
+    cams = (scene.CAMERA_NAMES.index("front"), scene.CAMERA_NAMES.index("wrist"))
+    ccfg = dataclasses.replace(control.ControlConfig(), record_every=every)
+    rb = control.robot_of(world.mjx_model)
+
+    @jax.jit
+    def run(st):
+        keyframes, _ = task.expert(world, st.d, st.ep)
+        obs = lambda d: camera.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows).rgb  # noqa: E731
+
+        def body(st, action):
+            m = env_model(world, st.ep)
+            d, info = control.execute(m, st.d, action, rb, ccfg, obs)
+            ep = task.update(world, d, st.ep)
+            return EnvState(d, ep, st.k + 1, st.failed | ~info.ok, st.reason), info.frames
+
+        st, frames = jax.lax.scan(body, st, keyframes)
+        return frames.reshape((-1,) + frames.shape[2:]), task.success(world, st.d, st.ep) & ~st.failed
+
+    frames, ok = run(st)
+    return np.asarray(frames), bool(ok)

@@ -24,9 +24,7 @@ from typing import Sequence
 
 import mujoco
 import numpy as np
-
-with contextlib.redirect_stdout(io.StringIO()):  # mujoco.mjx prints a notice when Warp is absent
-    from mujoco import mjx
+from mujoco import mjx
 
 from cpjax import geometry as geo
 from cpjax.sim import robot

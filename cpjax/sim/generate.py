@@ -1,0 +1,60 @@
+"""Expert demonstrations in batches, as host arrays ready for the dataset writer.
+
+Episode i of a task always gets the key fold_in(PRNGKey(seed), i) and a variation drawn from
+fold_in(PRNGKey(seed + 1), i), whatever the batch size: the same seed gives the same episodes
+and, since the dataset writer is deterministic, the same bytes. A short last batch is padded to
+the full batch (one compiled program) and trimmed.
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpjax.sim import rollout
+from cpjax.sim.tasks.base import Task
+
+
+def rollout_config(sim) -> rollout.RolloutConfig:
+    """RolloutConfig of a config.SimConfig."""
+    return rollout.RolloutConfig(control=sim.control, render=True, record_wrist=sim.record_wrist, shadows=sim.shadows)
+
+
+def episode_keys(seed: int, task: Task, start: int, n: int) -> tuple[jax.Array, jax.Array]:
+    """Keys [n, 2] and variations [n] of episodes start..start+n-1."""
+    idx = jnp.arange(start, start + n)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i))(idx)
+    var_keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed + 1), i))(idx)
+    variations = jax.vmap(lambda k: jax.random.randint(k, (), 0, task.n_variations))(var_keys)
+    return keys, variations.astype(jnp.int32)
+
+
+def demo_to_arrays(task: Task, demo: rollout.Demo, episodes: np.ndarray) -> dict[str, np.ndarray]:
+    """Flatten a batched Demo into the dataset's named arrays (leading axis E)."""
+    d = jax.tree.map(np.asarray, demo)
+    out = {
+        "rgb": d.obs.rgb, "depth": d.obs.depth, "intrinsics": d.obs.intrinsics, "cam2world": d.obs.cam2world,
+        "proprio": d.obs.proprio, "action": d.action, "n_keyframes": d.n_keyframes.astype(np.int32),
+        "success": d.success, "failed": d.failed, "reason": d.reason.astype(np.int32),
+        "variation": d.variation.astype(np.int32), "episode": episodes.astype(np.int32),
+        "instruction": np.array([task.instruction(int(v)) for v in d.variation]),
+    }
+    if d.wrist is not None:
+        out.update(wrist_rgb=d.wrist.rgb, wrist_depth=d.wrist.depth, wrist_cam2world=d.wrist.cam2world,
+                   ee_pos=d.wrist.ee_pos)
+    return out
+
+
+def demo_shards(task: Task, sim, episodes: int, seed: int = 0) -> Iterator[dict[str, np.ndarray]]:
+    """Yield the task's demonstrations batch by batch (`sim` is a config.SimConfig)."""
+    world = task.world(sim.scene)
+    fn = rollout.demo_fn(world, task, rollout_config(sim))
+    for start in range(0, episodes, sim.batch):
+        n = min(sim.batch, episodes - start)
+        keys, variations = episode_keys(seed, task, start, sim.batch)
+        demo = fn(keys, variations)
+        demo = jax.tree.map(lambda x: x[:n], demo)
+        yield demo_to_arrays(task, demo, np.arange(start, start + n))
