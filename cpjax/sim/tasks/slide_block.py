@@ -27,6 +27,7 @@ SUCCESS_RADIUS = 0.04
 # of sliding on for decimetres after the executor's fast pushes.
 BLOCK_DAMPING = 15.0
 REGION = ((0.1, 0.36), (-0.26, 0.26))
+REACH_X, REACH_Y = 0.42, 0.32  # an L-path corner beyond these is out of the hand's reach
 FINGER_HALF_X = 0.009  # closed fingers' half thickness along the push
 TARGET_RGBA = np.array([(*c, 1.0) for _, c in TARGETS], np.float32)
 
@@ -75,33 +76,31 @@ class SlideBlockToColorTarget(base.Task):
         return qpos, base.Episode(variation, body_pos, rgba, info)
 
     def expert(self, world, d, ep):
-        """Two face-on pushes (an L-shaped path along the block's own axes).
+        """Face-on pushes along the block's own axes: an L-shaped path in two legs.
 
-        A flat pusher centred on a block face pushes it straight without turning it, while
-        a push at an arbitrary angle hits a corner first and lets the block veer off; so the
-        offset to the goal is split along the block's face normals and pushed in two legs:
-        lower the closed gripper behind the block, push, lift, go behind it again, push.
+        A flat pusher centred on a block face moves the block straight without turning it;
+        pushing obliquely lets the block slip sideways along the fingers (seen: 4 cm off at
+        40 degrees). So the offset to the goal is split along the block's two face normals and
+        pushed leg by leg: hover behind the block, lower the closed gripper, push, lift. Of the
+        two L-paths, the expert takes the one whose corner lies farther from the robot (near
+        the base a top-down hand cannot reach the table), unless that corner is out of reach.
         """
         info = ep.info
-        yaw = info.yaw
-        e1 = jnp.array([jnp.cos(yaw), jnp.sin(yaw)])
-        e2 = jnp.array([-jnp.sin(yaw), jnp.cos(yaw)])
+        e1 = jnp.array([jnp.cos(info.yaw), jnp.sin(info.yaw)])
+        e2 = jnp.array([-jnp.sin(info.yaw), jnp.cos(info.yaw)])
         delta = info.goal[:2] - info.block[:2]
         a, b = jnp.dot(delta, e1), jnp.dot(delta, e2)
         z = scene.TABLE_Z + 0.02
-        up = jnp.array([0.0, 0.0, 0.1])
+        up = jnp.array([0.0, 0.0, 0.045])  # fingertips clear the block top by 9 mm
 
         def leg(centre, axis, length):
             u = axis * jnp.where(length < 0, -1.0, 1.0)
-            ang = jnp.arctan2(u[1], u[0])
-            # The hand's x axis points along the push: the closed fingers' 3.6 cm face the
-            # block. The gripper is symmetric under a half turn: keep |yaw| <= 90 degrees.
-            ang = jnp.where(ang > math.pi / 2, ang - math.pi, jnp.where(ang < -math.pi / 2, ang + math.pi, ang))
-            q = base.top_down_quat(ang)
+            # The hand's x axis along the push puts the closed fingers' flat 3.6 cm side on the
+            # face; the gripper is symmetric under a half turn: keep |yaw| <= 90 degrees.
+            yaw = jnp.mod(jnp.arctan2(u[1], u[0]) + math.pi / 2, math.pi) - math.pi / 2
             start = centre - u * (HALF + FINGER_HALF_X + 0.02)
             end = centre + axis * length - u * (HALF + FINGER_HALF_X)
-            s3, e3 = jnp.append(start, z), jnp.append(end, z)
-            return q, s3, e3
+            return base.top_down_quat(yaw), jnp.append(start, z), jnp.append(end, z)
 
         def l_path(ax1, l1, ax2, l2):
             q1, s1, f1 = leg(info.block[:2], ax1, l1)
@@ -112,14 +111,12 @@ class SlideBlockToColorTarget(base.Task):
                    base.keypose(f2, q2, 0.0, 1.0)]
             return jnp.stack(kfs), info.block[:2] + ax1 * l1
 
-        # Of the two L-paths (along e1 first, or e2 first) take the one whose corner is nearer
-        # the middle of the workspace: the other may leave the arm's reach.
         k_a, corner_a = l_path(e1, a, e2, b)
         k_b, corner_b = l_path(e2, b, e1, a)
-        mid = jnp.array([np.mean(base.WORKSPACE[0]), np.mean(base.WORKSPACE[1])])
-        first_a = jnp.linalg.norm(corner_a - mid) <= jnp.linalg.norm(corner_b - mid)
-        kfs = jnp.where(first_a, k_a, k_b)
-        return kfs, jnp.int32(self.max_keyframes)
+        fits = lambda c: (c[0] < REACH_X) & (jnp.abs(c[1]) < REACH_Y)  # noqa: E731
+        farther_a = corner_a[0] >= corner_b[0]
+        first_a = jnp.where(fits(corner_a) == fits(corner_b), farther_a, fits(corner_a))
+        return jnp.where(first_a, k_a, k_b), jnp.int32(self.max_keyframes)
 
     def success(self, world, d, ep):
         block = d.xpos[world.body("block")]

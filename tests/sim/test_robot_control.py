@@ -1,0 +1,132 @@
+"""Kinematics against MuJoCo C, IK round trips, and the keypose executor on the CPU."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from cpjax import geometry as geo
+from cpjax.sim import control, robot, scene
+from cpjax.sim.tasks import base
+
+BLOCK = (f'<body name="block" pos="0.2 0.05 {scene.TABLE_Z + 0.025}"><freejoint/>'
+         f'<geom type="box" size="0.025 0.025 0.025" mass="0.05" {scene.OBJECT_CONTACT}/></body>')
+
+
+@pytest.fixture(scope="module")
+def world():
+    return scene.build_world(BLOCK, ["block"])
+
+
+@pytest.fixture(scope="module")
+def rb(world):
+    return control.robot_of(world.mjx_model)
+
+
+@pytest.fixture(scope="module")
+def ik_fn(rb):
+    return jax.jit(lambda p, q, s: control.ik_best(rb, p, q, s, control.ControlConfig()))
+
+
+@pytest.fixture(scope="module")
+def exec_fn(world, rb):
+    return jax.jit(lambda d, k: control.execute(world.mjx_model, d, k, rb))
+
+
+@pytest.fixture(scope="module")
+def d0(world):
+    m = world.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = world.home_qpos
+    d.ctrl[:7], d.ctrl[7:9] = robot.Q_HOME, robot.FINGER_MAX
+    mujoco.mj_forward(m, d)
+    return mjx.put_data(m, d, impl="jax")
+
+
+def test_model_has_published_joint_limits(world):
+    # The Panda's FCI limits must be what the compiled model enforces.
+    m = world.mj_model
+    for i in range(7):
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}")
+        np.testing.assert_allclose(m.jnt_range[jid], [robot.Q_MIN[i], robot.Q_MAX[i]], atol=1e-6)
+    for s in ("left", "right"):
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}")
+        np.testing.assert_allclose(m.jnt_range[jid], [0.0, 0.04])
+
+
+def test_fk_matches_mujoco_c(world):
+    # Our pure-JAX chain and MuJoCo's compiled model are independent computations of the same
+    # DH parameters: the TCP site and every link frame must agree to float32 precision.
+    m = world.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    fk = jax.jit(lambda q: robot.fk_frames(q, jnp.asarray(robot.BASE_POS)))
+    for _ in range(25):
+        q = rng.uniform(robot.Q_MIN, robot.Q_MAX).astype(np.float32)
+        d.qpos[world.arm_qadr] = q
+        mujoco.mj_forward(m, d)
+        fr = fk(q)
+        np.testing.assert_allclose(fr.pos[-1], d.site_xpos[world.tcp_site], atol=2e-5)
+        np.testing.assert_allclose(fr.rot[-1], d.site_xmat[world.tcp_site].reshape(3, 3), atol=2e-5)
+        for i in range(7):
+            bid = world.body(f"link{i + 1}")
+            np.testing.assert_allclose(fr.pos[i], d.xpos[bid], atol=2e-5)
+            np.testing.assert_allclose(fr.rot[i], d.xmat[bid].reshape(3, 3), atol=2e-5)
+
+
+def test_ik_round_trip(ik_fn):
+    # Poses made by FK from random in-limit joints are reachable by construction, so IK must
+    # get back to the same tool pose (not necessarily the same joints: the arm is redundant).
+    rng = np.random.default_rng(1)
+    base_pos = jnp.asarray(robot.BASE_POS)
+    hits = 0
+    for _ in range(10):
+        q_true = np.clip(robot.Q_HOME + rng.normal(0, 0.4, 7), robot.Q_MIN, robot.Q_MAX).astype(np.float32)
+        p, r = robot.fk(q_true, base_pos)
+        q, pe, re, good = ik_fn(p, geo.mat_to_quat(r), jnp.asarray(robot.Q_HOME))
+        p2, r2 = robot.fk(q, base_pos)
+        if bool(good):
+            hits += 1
+            assert float(jnp.linalg.norm(p2 - p)) < 1e-3
+            assert float(geo.quat_angle(geo.mat_to_quat(r2), geo.mat_to_quat(r))) < 1e-2
+        assert np.all(np.asarray(q) >= robot.Q_MIN - 1e-6) and np.all(np.asarray(q) <= robot.Q_MAX + 1e-6)
+    assert hits >= 9  # perturbations of 0.4 rad around home stay in one IK basin
+
+
+def test_execute_grasp_lift_release(world, exec_fn, d0):
+    down = base.top_down_quat(0.0)
+    z = scene.TABLE_Z + 0.025
+    blk = world.body("block")
+    d, info = exec_fn(d0, base.keypose([0.2, 0.05, z], down, 0.0, 0.0))  # approach, close
+    assert bool(info.ok) and int(info.grasped) == 0
+    np.testing.assert_allclose(d.site_xpos[world.tcp_site], [0.2, 0.05, z], atol=5e-3)
+    d, info = exec_fn(d, base.keypose([0.1, -0.1, z + 0.15], down, 0.0, 1.0))  # carry
+    assert int(info.grasped) == 0
+    # The welded block rides along: it is 15 cm up and 14 cm across, within a centimetre.
+    np.testing.assert_allclose(d.xpos[blk], [0.1, -0.1, z + 0.15], atol=0.012)
+    d, info = exec_fn(d, base.keypose([0.1, -0.1, z + 0.002], down, 1.0, 0.0))  # put down, open
+    assert int(info.grasped) == -1
+    d, info = exec_fn(d, base.keypose([0.1, -0.1, z + 0.15], down, 1.0, 1.0))  # leave
+    np.testing.assert_allclose(d.xpos[blk], [0.1, -0.1, z], atol=0.012)  # it stayed on the table
+
+
+@pytest.mark.parametrize("bad", ["far", "nan"])
+def test_unreachable_or_nan_pose_fails_cleanly(world, exec_fn, d0, bad):
+    kp = base.keypose([2.0, 0.0, 0.8], base.top_down_quat(0.0), 1.0, 0.0)
+    if bad == "nan":
+        kp = kp.at[1].set(jnp.nan)
+    d, info = exec_fn(d0, kp)
+    assert not bool(info.ok)
+    assert int(info.reason) == (control.UNREACHABLE if bad == "far" else control.BAD_INPUT)
+    assert control.REASONS[int(info.reason)]
+    assert np.isfinite(np.asarray(d.qpos)).all() and np.isfinite(np.asarray(d.qvel)).all()
+    # The arm held still instead of chasing the pose.
+    np.testing.assert_allclose(d.qpos[world.arm_qadr], d0.qpos[world.arm_qadr], atol=2e-2)
+
+
+def test_execute_compiles_once(exec_fn, d0):
+    before = exec_fn._cache_size()
+    exec_fn(d0, base.keypose([0.2, 0.0, 1.0], base.top_down_quat(0.3), 1.0, 1.0))
+    assert exec_fn._cache_size() == before

@@ -1,0 +1,95 @@
+"""Each task on the CPU: deterministic sampling, success false at reset and true after the
+expert, and an instruction for every variation."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpjax.sim import control, rollout
+from cpjax.sim.tasks import ALIASES, TASKS, get_task
+
+CFG = rollout.RolloutConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
+SEEDS = 3
+
+
+@pytest.fixture(scope="module", params=sorted(TASKS))
+def task_env(request):
+    task = TASKS[request.param]
+    world = task.world()
+    reset = jax.jit(lambda k, v: rollout.reset(world, task, k, v))
+    return task, world, reset
+
+
+def test_registry_names_and_aliases():
+    assert set(TASKS) == {"push_buttons", "slide_block_to_color_target", "stack_blocks"}
+    for alias, name in ALIASES.items():
+        assert get_task(alias) is TASKS[name]
+    with pytest.raises(ValueError, match="unknown task 'open_fridge'; known tasks: push_buttons"):
+        get_task("open_fridge")
+
+
+def test_variation_counts_match_rlbench():
+    # RLBench's counts for these three tasks (the paper's Table 6).
+    assert {n: t.n_variations for n, t in TASKS.items()} == {
+        "push_buttons": 50, "slide_block_to_color_target": 4, "stack_blocks": 60}
+
+
+def test_sample_is_deterministic_per_seed(task_env):
+    task, world, reset = task_env
+    a = reset(jax.random.PRNGKey(5), jnp.int32(1))
+    b = reset(jax.random.PRNGKey(5), jnp.int32(1))
+    c = reset(jax.random.PRNGKey(6), jnp.int32(1))
+    for x, y in zip(jax.tree.leaves((a.d.qpos, a.ep)), jax.tree.leaves((b.d.qpos, b.ep))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    moved = np.abs(np.asarray(a.d.qpos) - np.asarray(c.d.qpos)).max() + np.abs(np.asarray(a.ep.body_pos) - np.asarray(c.ep.body_pos)).max()
+    assert moved > 0.01  # another seed places things elsewhere
+
+
+def test_success_false_at_reset(task_env):
+    task, world, reset = task_env
+    for s in range(SEEDS):
+        st = reset(jax.random.PRNGKey(s), jnp.int32(s % task.n_variations))
+        assert not bool(task.success(world, st.d, st.ep))
+
+
+def test_expert_succeeds(task_env):
+    task, world, _ = task_env
+    fn = rollout.demo_fn(world, task, CFG)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(11), i))(jnp.arange(SEEDS))
+    variations = jnp.array([0, task.n_variations // 2, task.n_variations - 1], jnp.int32)
+    demo = fn(keys, variations)
+    assert np.asarray(demo.success).all(), (np.asarray(demo.success), np.asarray(demo.reason))
+    assert not np.asarray(demo.failed).any()
+    assert np.isfinite(np.asarray(demo.action)).all()
+    n = np.asarray(demo.n_keyframes)
+    assert ((n >= 1) & (n <= task.max_keyframes)).all()
+
+
+def _template_regex(template: str) -> str:
+    # "push the {c1} button[, then ...]" -> optional groups for [...], a word for {field}.
+    rx = re.escape(template).replace(r"\[", "(?:").replace(r"\]", ")?")
+    return "^" + re.sub(r"\\\{\w+\\\}", r"[a-z0-9 ]+?", rx) + "$"
+
+
+def test_every_variation_has_its_instruction():
+    for task in TASKS.values():
+        texts = [task.instruction(v) for v in range(task.n_variations)]
+        rx = _template_regex(task.template)
+        for t in texts:
+            assert re.match(rx, t), (task.name, t, rx)
+        with pytest.raises(ValueError, match="out of range"):
+            task.instruction(task.n_variations)
+        with pytest.raises(ValueError, match="out of range"):
+            task.instruction(-1)
+    # Variations that differ in what is asked differ in the text.
+    stack = TASKS["stack_blocks"]
+    assert len({stack.instruction(v) for v in range(60)}) == 60
+    assert stack.instruction(0) == "stack 2 red blocks" and stack.instruction(59) == "stack 4 white blocks"
+    slide = TASKS["slide_block_to_color_target"]
+    assert [slide.instruction(v) for v in range(4)] == [
+        f"slide the block to {c} target" for c in ("green", "blue", "pink", "yellow")]
+    push = TASKS["push_buttons"]
+    assert [push.instruction(v).count("button") for v in range(3)] == [1, 2, 3]  # n = 1 + v % 3
