@@ -73,12 +73,14 @@ def _tasks(names: str):
 def _check_out(path: Path, overwrite: bool, is_dir: bool):
     if path.exists() and not overwrite:
         raise BadInput(f"output {str(path)!r} exists; pass --overwrite to replace it")
-    parent = path.resolve().parent
-    probe = parent
+    probe = path.resolve().parent
     while not probe.exists():
         probe = probe.parent
-    if not os.access(probe, os.W_OK) or not probe.is_dir():
-        raise BadInput(f"output {str(path)!r} cannot be written: {str(probe)!r} is not a writable directory")
+    try:  # a real write, not os.access: root passes access checks on read-only file systems
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError:
+        raise BadInput(f"output {str(path)!r} cannot be written: {str(probe)!r} is not a writable directory") from None
 
 
 def cmd_tasks(_args) -> int:
@@ -184,7 +186,8 @@ def cmd_render(args) -> int:
 
     fr = jax.jit(lambda d, rgba: camera.render(world, d, rgba, shadows=args.shadows))(st.d, st.ep.geom_rgba)
     fr = jax.tree.map(np.asarray, fr)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent if out.resolve().parent.exists() else None))
+    out.resolve().parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
     try:
         media.write_png(tmp / "cameras.png", media.contact_sheet(fr.rgb, fr.depth, names=_camera_names()))
         np.save(tmp / "depth.npy", fr.depth.astype(np.float32))
@@ -239,6 +242,7 @@ def cmd_video(args) -> int:
     from cpjax.sim import media, rollout
 
     frames, success = rollout.video_frames(world, task, st, shadows=args.shadows)
+    out.resolve().parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.mp4")
     try:
         media.write_mp4(tmp, np.concatenate([frames[:, 0], frames[:, 1]], axis=2), fps=20)
@@ -253,7 +257,10 @@ def cmd_video(args) -> int:
 
 
 def main(argv=None) -> int:
+    from cpjax._cache import enable_compile_cache
+
     args = _parser().parse_args(argv)
+    enable_compile_cache()
     try:
         return {"tasks": cmd_tasks, "generate": cmd_generate, "render": cmd_render, "video": cmd_video}[args.cmd](args)
     except BadInput as e:

@@ -179,7 +179,7 @@ def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int =
 
     @jax.jit
     def run(st):
-        keyframes, _ = task.expert(world, st.d, st.ep)
+        keyframes, n = task.expert(world, st.d, st.ep)
         obs = lambda d: camera.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows).rgb  # noqa: E731
 
         def body(st, action):
@@ -189,7 +189,8 @@ def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int =
             return EnvState(d, ep, st.k + 1, st.failed | ~info.ok, st.reason), info.frames
 
         st, frames = jax.lax.scan(body, st, keyframes)
-        return frames.reshape((-1,) + frames.shape[2:]), task.success(world, st.d, st.ep) & ~st.failed
+        return frames, n, task.success(world, st.d, st.ep) & ~st.failed
 
-    frames, ok = run(st)
-    return np.asarray(frames), bool(ok)
+    frames, n, ok = run(st)
+    frames = np.asarray(frames)[: int(n)]  # the padding keyframes repeat the last: not shown
+    return frames.reshape((-1,) + frames.shape[2:]), bool(ok)
