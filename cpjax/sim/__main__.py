@@ -56,21 +56,23 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _tasks(names: str):
+def _task(name: str):
     from cpjax.sim.tasks import get_task
 
-    out = []
-    for n in [s for s in names.split(",") if s.strip()]:
-        try:
-            out.append(get_task(n))
-        except ValueError as e:
-            raise BadInput(str(e)) from None
+    try:
+        return get_task(name)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+
+
+def _tasks(names: str):
+    out = [_task(n) for n in names.split(",") if n.strip()]
     if not out:
         raise BadInput("no task given: --tasks needs at least one name")
     return out
 
 
-def _check_out(path: Path, overwrite: bool, is_dir: bool):
+def _check_out(path: Path, overwrite: bool):
     if path.exists() and not overwrite:
         raise BadInput(f"output {str(path)!r} exists; pass --overwrite to replace it")
     probe = path.resolve().parent
@@ -120,7 +122,7 @@ def cmd_generate(args) -> int:
     except cfgmod.ConfigError as e:
         raise BadInput(str(e)) from None
     out = Path(args.out)
-    _check_out(out, args.overwrite, True)
+    _check_out(out, args.overwrite)
 
     import jax
 
@@ -149,8 +151,8 @@ def cmd_generate(args) -> int:
     return 0
 
 
-def _episode(task, seed: int, variation, shadows: bool):
-    """Sample one episode and its expert; returns (world, state, keyframes, n, variation)."""
+def _episode(task, seed: int, variation):
+    """Sample one episode: (world, initial state, variation)."""
     import jax
     import jax.numpy as jnp
 
@@ -168,15 +170,10 @@ def _episode(task, seed: int, variation, shadows: bool):
 
 
 def cmd_render(args) -> int:
-    from cpjax.sim.tasks import get_task
-
-    try:
-        task = get_task(args.task)
-    except ValueError as e:
-        raise BadInput(str(e)) from None
+    task = _task(args.task)
     out = Path(args.out)
-    _check_out(out, args.overwrite, True)
-    world, st, variation = _episode(task, args.seed, args.variation, args.shadows)
+    _check_out(out, args.overwrite)
+    world, st, variation = _episode(task, args.seed, args.variation)
 
     import jax
     import mujoco
@@ -225,17 +222,12 @@ def _replace_dir(tmp: Path, out: Path):
 
 
 def cmd_video(args) -> int:
-    from cpjax.sim.tasks import get_task
-
-    try:
-        task = get_task(args.task)
-    except ValueError as e:
-        raise BadInput(str(e)) from None
+    task = _task(args.task)
     out = Path(args.out)
     if out.suffix.lower() != ".mp4":
         raise BadInput(f"--out must name an .mp4 file, got {str(out)!r}")
-    _check_out(out, args.overwrite, False)
-    world, st, variation = _episode(task, args.seed, args.variation, args.shadows)
+    _check_out(out, args.overwrite)
+    world, st, variation = _episode(task, args.seed, args.variation)
 
     import numpy as np
 
