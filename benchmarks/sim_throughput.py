@@ -221,10 +221,10 @@ def main(argv=None):
         physics(world, task, [int(b) for b in args.physics_batches.split(",")], 100, results, save)
     if "camera" in sections:
         cameras(world, task, [int(b) for b in args.camera_batches.split(",")], results, save)
-    if "demos" in sections:
-        demos([get_task(t) for t in args.demo_tasks.split(",")], args.demo_batch, results, save)
     if "mujoco_c" in sections:
         mujoco_c(world, task, results, save, tuple(int(x) for x in args.pool.split(",")), 1 if args.quick else 4)
+    if "demos" in sections:
+        demos([get_task(t) for t in args.demo_tasks.split(",")], args.demo_batch, results, save)
     # Summary against the targets.
     phys = [r for r in results.get("physics", []) if "steps_per_s" in r]
     cam = [r for r in results.get("camera", []) if "frames_per_s" in r]
