@@ -99,16 +99,6 @@ def quat_angle(a: jax.Array, b: jax.Array) -> jax.Array:
     return 2.0 * jnp.arccos(jnp.clip(d, 0.0, 1.0))
 
 
-def rot_error(r_target: jax.Array, r: jax.Array) -> jax.Array:
-    """Rotation vector (3,) taking r to r_target, in the world frame; zero-safe.
-
-    Uses the skew part of r_target r^T (the small-angle log map), which is smooth and
-    exact in direction; its magnitude is sin(angle), enough for a Newton-style IK.
-    """
-    e = r_target @ r.T
-    return 0.5 * jnp.stack([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
-
-
 def euler_xyz_to_quat(euler: jax.Array) -> jax.Array:
     """Quaternion of extrinsic x-y-z Euler angles (radians), the convention of RLBench/RVT."""
     qx = axis_angle_to_quat(jnp.array([1.0, 0.0, 0.0]), euler[..., 0])

@@ -276,7 +276,7 @@ def set_grasp(d: mjx.Data, rb: Robot, index: jax.Array) -> mjx.Data:
     return d.replace(eq_active=d.eq_active.at[rb.weld_ids].set(onehot), userdata=ud)
 
 
-def _run_phase(m, d, rb, ctrl_fn, n_steps, cfg, observe, t0):
+def _run_phase(m, d, rb, ctrl_fn, n_steps, cfg, observe):
     """Step `n_steps` substeps with ctrl_fn(k) as the control; record `observe` if asked."""
     rec = cfg.record_every if observe is not None else 0
 
@@ -352,7 +352,7 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
         qb = _along(vias_b, _smooth((k + 1 - t_move) / t_app))
         return arm_ctrl(jnp.where(k < t_move, qa, qb))
 
-    d, obs_arm = _run_phase(m, d, rb, path, cfg.arm_steps, cfg, observe, 0)
+    d, obs_arm = _run_phase(m, d, rb, path, cfg.arm_steps, cfg, observe)
 
     # Phase 4: the gripper. Release before opening; attach before closing, when an object
     # is between the fingers and nothing is attached yet.
@@ -362,7 +362,7 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
     d = jax.lax.cond(new_grasp != holding, lambda d: set_grasp(d, rb, new_grasp), lambda d: d, d)
     finger_target = jnp.where(grip_open, robot.FINGER_MAX, 0.0)
     ctrl_grip = d.ctrl.at[:n_arm].set(q_goal).at[n_arm:n_arm + 2].set(finger_target)
-    d, obs_grip = _run_phase(m, d, rb, lambda k: ctrl_grip, cfg.gripper_steps, cfg, observe, 0)
+    d, obs_grip = _run_phase(m, d, rb, lambda k: ctrl_grip, cfg.gripper_steps, cfg, observe)
 
     frames = None
     if observe is not None and cfg.record_every > 0:

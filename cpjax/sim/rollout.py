@@ -160,16 +160,6 @@ def demo_fn(world: scene.World, task: base.Task, cfg: RolloutConfig):
     return jax.jit(batched(lambda k, v: demo(world, task, k, v, cfg)))
 
 
-def sample_variations(key: jax.Array, task: base.Task, n: int) -> jax.Array:
-    """Uniformly drawn variations [n] (int32)."""
-    return jax.random.randint(key, (n,), 0, task.n_variations).astype(jnp.int32)
-
-
-def to_numpy(tree) -> dict:
-    """Device arrays to host NumPy (leaves only; None stays None)."""
-    return jax.tree.map(np.asarray, tree)
-
-
 def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int = 5, shadows: bool = False):
     """Front and wrist frames (T, 2, H, W, 3) of the expert's episode from state `st`, one
     every `every` substeps, and whether it succeeded. Host-side convenience for the CLI."""
