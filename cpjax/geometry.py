@@ -107,6 +107,45 @@ def euler_xyz_to_quat(euler: jax.Array) -> jax.Array:
     return quat_mul(qz, quat_mul(qy, qx))
 
 
+def quat_to_euler_xyz(q: jax.Array) -> jax.Array:
+    """Extrinsic x-y-z Euler angles (..., 3), radians in [-pi, pi], of quaternion(s) (..., 4).
+
+    The inverse of `euler_xyz_to_quat` (scipy's "xyz"): R = Rz(c) Ry(b) Rx(a). At gimbal lock
+    (|b| = pi / 2) only a - c (or a + c) is defined; a is then set to 0.
+    """
+    r = quat_to_mat(q)
+    sin_b = jnp.clip(-r[..., 2, 0], -1.0, 1.0)
+    b = jnp.arcsin(sin_b)
+    locked = jnp.abs(sin_b) > 1.0 - 1e-6
+    a = jnp.where(locked, 0.0, jnp.arctan2(r[..., 2, 1], r[..., 2, 2]))
+    # Locked: R[0:2, 1] = (sin(a - c) sin b ... ) reduces, with a = 0, to (-sin c, cos c).
+    c = jnp.where(locked, jnp.arctan2(-r[..., 0, 1], r[..., 1, 1]), jnp.arctan2(r[..., 1, 0], r[..., 0, 0]))
+    return jnp.stack([a, b, c], -1)
+
+
+def euler_to_bins(euler: jax.Array, num_bins: int = 72) -> jax.Array:
+    """Discrete Euler bins (int32, same shape) of angles in radians, RVT-2's rule: bin k holds
+    angles nearest to -pi + k * 2 pi / num_bins (72 bins of 5 degrees), wrapping at +-pi."""
+    step = 2.0 * np.pi / num_bins
+    k = jnp.round((euler + np.pi) / step).astype(jnp.int32)
+    return jnp.mod(k, num_bins)
+
+
+def bins_to_euler(bins: jax.Array, num_bins: int = 72) -> jax.Array:
+    """Angles in radians of Euler bins (the bin centres), inverse of `euler_to_bins`."""
+    return bins.astype(jnp.float32) * (2.0 * np.pi / num_bins) - np.pi
+
+
+def quat_to_euler_bins(q: jax.Array, num_bins: int = 72) -> jax.Array:
+    """Rotation target (..., 3) int32 bins (x, y, z) of quaternion(s) (..., 4), as RVT-2's."""
+    return euler_to_bins(quat_to_euler_xyz(q), num_bins)
+
+
+def euler_bins_to_quat(bins: jax.Array, num_bins: int = 72) -> jax.Array:
+    """Quaternion (..., 4) of (..., 3) x-y-z Euler bins (their centres)."""
+    return euler_xyz_to_quat(bins_to_euler(bins, num_bins))
+
+
 # --- SE(3) -----------------------------------------------------------------------------------
 
 

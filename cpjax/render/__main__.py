@@ -1,0 +1,130 @@
+"""Command line of the renderer: `python -m cpjax.render show`.
+
+  show --task T --seed S --out views.png     the 3 static views, the 3 zoomed views (x4 around
+                                             the expert's first keyframe) and the dynamic
+                                             view of a simulated scene, side by side: colour
+                                             on top, depth below, the keyframe marked (+)
+
+Bad input (unknown task, variation out of range, an output that is not a .png, exists without
+--overwrite or cannot be written, a size or fov out of range) prints one line and exits with
+code 2, leaving nothing written. A last line of JSON reports what was drawn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from cpjax.sim.__main__ import EXIT_BAD_INPUT, BadInput, _check_out, _episode, _task
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m cpjax.render", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("show", help="draw the virtual views of one simulated scene")
+    s.add_argument("--task", required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--variation", type=int, default=None, help="default: drawn from the seed")
+    s.add_argument("--out", required=True, help="a .png file")
+    s.add_argument("--size", type=int, default=224, help="view size in pixels (RVT-2: 224)")
+    s.add_argument("--scale", type=float, default=4.0, help="stage-2 zoom (RVT-2: 4)")
+    s.add_argument("--fov", type=float, default=90.0, help="dynamic view's field of view, degrees")
+    s.add_argument("--overwrite", action="store_true")
+    return p
+
+
+def _colour_depth(depth, hit):
+    """Depth [H, W] (camera units, any range) -> uint8 [H, W, 3], near bright; black background."""
+    import cv2
+    import numpy as np
+
+    if hit.any():
+        lo, hi = float(depth[hit].min()), float(depth[hit].max())
+        x = np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
+    else:
+        x = np.zeros_like(depth)
+    img = cv2.applyColorMap((255 * (1.0 - x)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
+    return np.where(hit[..., None], img, 0).astype(np.uint8)
+
+
+def cmd_show(args) -> int:
+    task = _task(args.task)
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise BadInput(f"--out must name a .png file, got {str(out)!r}")
+    if not 8 <= args.size <= 1024:
+        raise BadInput(f"--size must be in 8..1024 pixels, got {args.size}")
+    if not 0.0 < args.fov < 180.0:
+        raise BadInput(f"--fov must be in (0, 180) degrees, got {args.fov}")
+    if not args.scale > 0:
+        raise BadInput(f"--scale must be > 0, got {args.scale}")
+    _check_out(out, args.overwrite)
+    world, st, variation = _episode(task, args.seed, args.variation)
+
+    import cv2
+    import jax
+    import numpy as np
+
+    from cpjax import render as rd
+    from cpjax.sim import camera, media
+
+    @jax.jit
+    def draw(d, ep):
+        fr = camera.render(world, d, ep.geom_rgba)
+        keyframes, _ = task.expert(world, d, ep)
+        cloud = rd.fuse(fr.rgb, fr.depth, fr.K, fr.cam2world)
+        pts = rd.normalise(cloud.xyz)
+        target = rd.normalise(keyframes[0, :3])
+        cams = rd.static_cameras(args.size)
+        stat = rd.render_views(cams, pts, cloud.rgb, cloud.valid)
+        zcams, zoomed = rd.zoomed_views(cams, pts, cloud.rgb, cloud.valid, target, args.scale)
+        dcam, dyn = rd.dynamic_view(pts, cloud.rgb, cloud.valid, fr.cam2world[3], args.fov, args.size)
+        images = jax.numpy.concatenate([stat.images, zoomed.images, dyn.images])
+        marks = jax.numpy.concatenate([rd.project_point(c, target)[0] for c in (cams, zcams, dcam)])
+        return images, marks, keyframes[0, :3], jax.numpy.mean(cloud.valid)
+
+    images, marks, target, frac = jax.tree.map(np.asarray, draw(st.d, st.ep))
+    names = [*rd.STATIC_VIEWS, *(f"{n} x{args.scale:g}" for n in rd.STATIC_VIEWS), "dynamic"]
+    hit = images[..., 6] != rd.BG_DEPTH
+    rgb = (np.clip(images[..., 3:6], 0.0, 1.0) * 255).round().astype(np.uint8)
+    depth = np.stack([_colour_depth(images[i, ..., 6], hit[i]) for i in range(len(names))])
+    for i, (u, v) in enumerate(marks):
+        for img in (rgb[i], depth[i]):
+            cv2.drawMarker(img, (int(round(u)), int(round(v))), (255, 0, 255), cv2.MARKER_CROSS,
+                           max(6, args.size // 16), 1)
+    sheet = np.concatenate([media.contact_sheet(rgb, names=names, scale=1),
+                            media.contact_sheet(depth, names=[n + " depth" for n in names], scale=1)], axis=0)
+    out.resolve().parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
+    try:
+        media.write_png(tmp, sheet)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
+                      "instruction": task.instruction(variation), "views": names, "size": args.size,
+                      "zoom_centre_world": [round(float(x), 4) for x in target],
+                      "valid_point_fraction": round(float(frac), 4), "blank_views": [n for n, h in zip(names, hit) if not h.any()]}))
+    return 0
+
+
+def main(argv=None) -> int:
+    from cpjax._cache import enable_compile_cache
+
+    args = _parser().parse_args(argv)
+    enable_compile_cache()
+    try:
+        return {"show": cmd_show}[args.cmd](args)
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
+
+    sys.exit(main())
