@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from cpjax.nets.mvt import NetConfig
 from cpjax.sim.control import ControlConfig
 from cpjax.sim.scene import SceneConfig
+
+CORE_TASKS = "push_buttons,slide_block_to_color_target,stack_blocks"
 
 
 class ConfigError(ValueError):
@@ -29,15 +32,83 @@ class SimConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Demos, optimisation and augmentation of `python -m cpjax.train`."""
+
+    tasks: str = CORE_TASKS  # comma-separated task names
+    episodes: int = 10  # expert demos a task
+    demo_seed: int = 0
+    batch: int = 8  # global batch, split over the local devices
+    steps: int = 300
+    lr: float = 0.0  # peak LAMB learning rate; 0: the paper's rule 1.0625e-5 x batch
+    warmup: int = 30
+    weight_decay: float = 1e-4  # the paper's table
+    lamb_8bit: bool = False  # the paper trains with 8-bit LAMB
+    clip_norm: float = 0.0  # global-norm gradient clipping (0: off)
+    seed: int = 0
+    aug_translation: float = 0.125  # metres an axis (RVT-2)
+    aug_yaw: float = 45.0  # degrees (RVT-2)
+    stage2_noise: float = 0.05  # cube units of uniform noise on stage 2's centre while training (RVT-2)
+    log_every: int = 10
+    ckpt_every: int = 100
+
+    @property
+    def task_list(self) -> tuple[str, ...]:
+        return tuple(t.strip() for t in self.tasks.split(",") if t.strip())
+
+    @property
+    def peak_lr(self) -> float:
+        return self.lr if self.lr > 0 else 1.0625e-5 * self.batch  # the paper, appendix A
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation sweeps: every episode of a task in one batched rollout."""
+
+    episodes: int = 25  # a task and seed (RLBench's protocol)
+    seeds: int = 3
+    max_steps: int = 25  # keyframe steps an episode
+    seed: int = 1000  # evaluation seeds start here, apart from the demos' seeds
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "cpu_tiny"
+    variant: str = "A"  # the paper's ablation: A = RVT-2, static views only
     sim: SimConfig = SimConfig()
+    net: NetConfig = NetConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
 
+
+VARIANTS = ("A",)  # B-F arrive with the dynamic-view stream and L_cgc
 
 PRESETS = {
-    "cpu_tiny": Config("cpu_tiny", SimConfig(batch=4)),
-    "gpu_small": Config("gpu_small", SimConfig(batch=256)),
-    "paper": Config("paper", SimConfig(batch=512)),
+    "cpu_tiny": Config(
+        "cpu_tiny",
+        sim=SimConfig(batch=4),
+        net=NetConfig(image_size=48, patch=8, width=64, heads=4, depth_view=1, depth_joint=1, im_channels=16,
+                      text_depth=1, head_hidden=64),
+        train=TrainConfig(tasks="push_buttons", episodes=8, batch=8, steps=200, lr=4e-3, warmup=20, log_every=10,
+                          ckpt_every=100),
+        eval=EvalConfig(episodes=6, seeds=1, max_steps=8),
+    ),
+    "gpu_small": Config(
+        "gpu_small",
+        sim=SimConfig(batch=256),
+        net=NetConfig(image_size=112, patch=8, width=256, heads=8, depth_view=2, depth_joint=2, im_channels=32,
+                      head_hidden=256, bf16=True),
+        train=TrainConfig(episodes=100, batch=64, steps=2000, lr=2e-3, warmup=100, log_every=50, ckpt_every=500),
+        eval=EvalConfig(episodes=25, seeds=3, max_steps=25),
+    ),
+    "paper": Config(
+        "paper",
+        sim=SimConfig(batch=512),
+        net=NetConfig(bf16=True),
+        train=TrainConfig(episodes=100, batch=512, steps=32500, warmup=2000, lamb_8bit=True, log_every=100,
+                          ckpt_every=2500),
+        eval=EvalConfig(),
+    ),
 }
 
 
@@ -91,6 +162,17 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
             raise ConfigError(f"malformed override {item!r}: expected section.field=value")
         key, text = item.split("=", 1)
         cfg = _set(cfg, key.strip().split("."), text.strip(), key.strip())
+    if cfg.variant not in VARIANTS:
+        raise ConfigError(f"unknown variant {cfg.variant!r}; implemented variants: {', '.join(VARIANTS)}")
+    for name in ("batch", "steps", "episodes"):
+        if getattr(cfg.train, name) < 1:
+            raise ConfigError(f"malformed value for 'train.{name}': {getattr(cfg.train, name)} (must be >= 1)")
+    if cfg.net.image_size % cfg.net.patch:
+        raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
+    if cfg.net.width % cfg.net.heads:
+        raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
+    if cfg.train.warmup > cfg.train.steps:
+        raise ConfigError(f"malformed value for 'train.warmup': {cfg.train.warmup} exceeds train.steps={cfg.train.steps}")
     sim = cfg.sim
     if sim.batch < 1:
         raise ConfigError(f"malformed value for 'sim.batch': {sim.batch} (must be >= 1)")

@@ -9,7 +9,9 @@ One step, per leaf w with gradient g, at step t = count + 1 (the LAMB paper's Al
     update = -lr(count) * trust * u
 
 The trust ratio is per tensor (per leaf): every leaf moves by lr * ||w|| whatever its gradient
-scale, which is what lets LAMB take large-batch learning rates.
+scale, which is what lets LAMB take large-batch learning rates. A leaf that stacks L layers'
+weights along its first axis (blocks scanned with `lax.scan`) can be marked `stacked`: its
+norms are then taken per slice `w[l]`, so each layer keeps its own trust ratio, as unstacked.
 """
 
 from __future__ import annotations
@@ -93,6 +95,7 @@ def _make_lamb(
     weight_decay: float,
     mask: Mask,
     stores: Callable[[tuple[int, ...]], tuple[_Store, _Store]],
+    stacked: Mask = None,
 ) -> Optimizer:
     """LAMB with each leaf's (mu, nu) storage chosen statically from its shape by `stores`."""
 
@@ -117,6 +120,7 @@ def _make_lamb(
         mu_leaves = treedef.flatten_up_to(state.mu)
         nu_leaves = treedef.flatten_up_to(state.nu)
         decay = _resolve_mask(mask, params, treedef)
+        per_layer = [False] * len(leaves) if stacked is None else _resolve_mask(stacked, params, treedef)
 
         t = (state.count + 1).astype(jnp.float32)
         corr1 = 1.0 - jnp.power(jnp.float32(b1), t)  # bias corrections, > 0 from t = 1
@@ -124,7 +128,7 @@ def _make_lamb(
         lr = _lr_at(learning_rate, state.count)
 
         updates, new_mu, new_nu = [], [], []
-        for w, g, mu_s, nu_s, dec in zip(leaves, g_leaves, mu_leaves, nu_leaves, decay):
+        for w, g, mu_s, nu_s, dec, lay in zip(leaves, g_leaves, mu_leaves, nu_leaves, decay, per_layer):
             s_mu, s_nu = stores(w.shape)
             w32, g32 = w.astype(jnp.float32), g.astype(jnp.float32)
             m = b1 * s_mu.decode(mu_s, w.shape) + (1.0 - b1) * g32
@@ -132,8 +136,9 @@ def _make_lamb(
             u = (m / corr1) / (jnp.sqrt(v / corr2) + eps)
             if weight_decay != 0.0:
                 u = u + weight_decay * jnp.asarray(dec, jnp.float32) * w32
-            w_norm = jnp.sqrt(jnp.sum(jnp.square(w32)))
-            u_norm = jnp.sqrt(jnp.sum(jnp.square(u)))
+            axes = tuple(range(1, w.ndim)) if (lay and w.ndim > 1) else None  # static per leaf
+            w_norm = jnp.sqrt(jnp.sum(jnp.square(w32), axis=axes, keepdims=axes is not None))
+            u_norm = jnp.sqrt(jnp.sum(jnp.square(u), axis=axes, keepdims=axes is not None))
             ok = (w_norm > 0) & (u_norm > 0)
             trust = jnp.where(ok, w_norm / jnp.where(ok, u_norm, 1.0), 1.0)
             updates.append((-lr * trust * u).astype(w.dtype))
@@ -157,6 +162,7 @@ def lamb(
     eps: float = 1e-6,
     weight_decay: float = 0.0,
     mask: Mask = None,
+    stacked: Mask = None,
 ) -> Optimizer:
     """LAMB with float32 moments.
 
@@ -167,7 +173,7 @@ def lamb(
     Returns Optimizer(init, update) with update(grads, state, params) -> (updates, state);
     add the updates with `apply_updates`. Updates have each param's dtype.
     """
-    return _make_lamb(learning_rate, b1, b2, eps, weight_decay, mask, lambda shape: (_F32, _F32))
+    return _make_lamb(learning_rate, b1, b2, eps, weight_decay, mask, lambda shape: (_F32, _F32), stacked)
 
 
 def lamb_8bit(
@@ -179,6 +185,7 @@ def lamb_8bit(
     mask: Mask = None,
     block_size: int = 256,
     min_8bit_size: int = 4096,
+    stacked: Mask = None,
 ) -> Optimizer:
     """LAMB whose moments are stored in 8 bits, block-wise (`cpjax.optim.quant`).
 
@@ -196,7 +203,7 @@ def lamb_8bit(
             return q_mu, q_nu
         return _F32, _F32
 
-    return _make_lamb(learning_rate, b1, b2, eps, weight_decay, mask, stores)
+    return _make_lamb(learning_rate, b1, b2, eps, weight_decay, mask, stores, stacked)
 
 
 def is_quantized(x: Any) -> bool:

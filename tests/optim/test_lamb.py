@@ -168,3 +168,20 @@ def test_chain_with_clipping():
     np.testing.assert_allclose(
         state[1].mu["a"], 0.1 * np.array([1.0, -2.0]) * 1e-3 / norm, rtol=1e-5
     )
+
+
+def test_stacked_leaf_gets_a_trust_ratio_per_layer():
+    # A [2, 3] leaf marked stacked must move exactly as two separate [3] leaves would: the
+    # scan-stacked blocks of the networks keep their per-layer LAMB step sizes.
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(rng.normal(size=(2, 3)), jnp.float32) * jnp.array([[1.0], [100.0]])
+    g = jnp.asarray(rng.normal(size=(2, 3)), jnp.float32)
+    opt = lamb(0.1, weight_decay=0.01, stacked={"w": True})
+    up, _ = opt.update({"w": g}, opt.init({"w": w}), {"w": w})
+    split = lamb(0.1, weight_decay=0.01)
+    sp = {"l0": w[0], "l1": w[1]}
+    ups, _ = split.update({"l0": g[0], "l1": g[1]}, split.init(sp), sp)
+    np.testing.assert_allclose(up["w"], jnp.stack([ups["l0"], ups["l1"]]), rtol=1e-6)
+    # Each layer moves by lr * ||w_l|| (the trust ratio's defining property), so the layer
+    # with 100x the norm moves 100x as far.
+    np.testing.assert_allclose(jnp.linalg.norm(up["w"], axis=1), 0.1 * jnp.linalg.norm(w, axis=1), rtol=1e-5)

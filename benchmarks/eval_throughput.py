@@ -1,0 +1,76 @@
+"""Benchmark: episodes per second of the evaluation sweep (the policy in the loop of batched
+MJX rollouts), on the tasks that exist.
+
+    python benchmarks/eval_throughput.py                                   # gpu_small, 25 x 3 a task
+    python benchmarks/eval_throughput.py --ckpt runs/gpu_small            # a trained policy
+    python benchmarks/eval_throughput.py --config cpu_tiny --episodes 2 --seeds 1   # CPU smoke
+
+Each task's episodes x seeds run as one jitted batch; the first call compiles, the second is
+timed. An untrained policy (no --ckpt) rarely succeeds, so its episodes run the full
+eval.max_steps: an upper bound on the time a trained policy's sweep takes. Reports episodes/s a
+task and overall, mean keyframe steps, and the projected time of RLBench's 1,350-episode
+protocol (18 tasks x 25 episodes x 3 seeds) at the measured rate. Impure; writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+import jax  # noqa: E402
+
+from cpjax import config as cfgmod  # noqa: E402
+from cpjax.nets import policy  # noqa: E402
+from cpjax.train import evaluate as ev  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="gpu_small")
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--ckpt", default=None)
+    ap.add_argument("--tasks", default=cfgmod.CORE_TASKS)
+    ap.add_argument("--episodes", type=int, default=25)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    if args.ckpt:
+        from cpjax.train.__main__ import config_from_checkpoint
+        from cpjax.train import checkpoint
+        from cpjax.train.step import init_state
+
+        cfg = config_from_checkpoint(Path(args.ckpt))
+        params = checkpoint.restore(args.ckpt, init_state(cfg), cfg).params
+    else:
+        cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
+        params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
+    tasks = tuple(t for t in args.tasks.split(",") if t)
+    res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
+           "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps, "tasks": {}}
+    total_n, total_s = 0, 0.0
+    for name in tasks:
+        t0 = time.perf_counter()
+        ev.evaluate(params, cfg, (name,), args.episodes, args.seeds)  # compiles
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        r, _ = ev.evaluate(params, cfg, (name,), args.episodes, args.seeds)
+        dt = time.perf_counter() - t0
+        n = args.episodes * args.seeds
+        res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "compile_s": compile_s,
+                              "mean_steps": r[name]["mean_steps"], "success": r[name]["success_mean"]}
+        total_n, total_s = total_n + n, total_s + dt
+        print(json.dumps({name: res["tasks"][name]}), flush=True)
+    res["episodes_per_second"] = total_n / total_s
+    res["projected_1350_episodes_s"] = 1350 / res["episodes_per_second"]
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1))
+    print(json.dumps({k: res[k] for k in ("device", "episodes_per_second", "projected_1350_episodes_s")}))
+
+
+if __name__ == "__main__":
+    main()

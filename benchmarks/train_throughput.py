@@ -1,0 +1,215 @@
+"""Benchmark: training throughput and inference latency of the static-view policy.
+
+    python benchmarks/train_throughput.py                         # the paper's sizes (GPU)
+    python benchmarks/train_throughput.py --config cpu_tiny --batches 4 --infer-batches 1,4   # CPU smoke
+    python benchmarks/train_throughput.py --out train.json
+
+At each training batch size: the median time of the whole jitted train step (draw, fuse,
+augment, render stage 1 and 2 views, both stages forward and backward, LAMB) and, separately
+jitted, of its parts: view preparation alone, forward + backward on prepared inputs, and the
+optimizer update; samples/s; model FLOPs a sample, counted analytically (matmuls and convs,
+2 FLOPs a multiply-add; training = 3x forward) and by XLA's cost analysis of the forward;
+utilisation of the device's dense bf16 peak. Inference: `policy.act` (rendering, both stages,
+the heatmap search, the heads) at each --infer-batches size. The data are synthetic 4-camera
+RGB-D observations of 128x128 (65,536 points), like the simulator's. Impure (timing, I/O);
+writes JSON with the device's name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cpjax import config as cfgmod  # noqa: E402
+from cpjax import geometry as geo  # noqa: E402
+from cpjax import optim  # noqa: E402
+from cpjax.nets import policy, text  # noqa: E402
+from cpjax.train import data  # noqa: E402
+from cpjax.train import step as steplib  # noqa: E402
+
+# Dense bf16 peaks (no sparsity), FLOP/s, from NVIDIA's datasheets (SXM parts).
+BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def peak_flops(kind: str) -> float | None:
+    for name, peak in BF16_PEAK.items():
+        if name in kind.upper():
+            return peak
+    return None
+
+
+def forward_flops(cfg) -> dict:
+    """Analytic forward FLOPs of one sample, per part (2 a multiply-add; softmax, norms and
+    elementwise ops left out, as in the usual MFU accounting)."""
+    n = cfg.net
+    s, p, c, d, r = n.image_size, n.patch, n.im_channels, n.width, n.rot_bins
+    v = policy.N_VIEWS
+    g2 = (s // p) ** 2
+    t_view, t_lang = v * g2, n.text_len
+    mlp = lambda t: 2 * t * (d * 2 * n.mlp_ratio * d + n.mlp_ratio * d * d)  # noqa: E731  GEGLU
+    block = lambda t, groups, tg: 2 * t * d * 3 * d + 2 * t * d * d + mlp(t) + groups * 2 * 2 * tg * tg * d  # noqa: E731
+    stage = {
+        "patchify": v * (2 * s * s * 10 * c + 2 * s * s * c * c) + 2 * t_view * 2 * c * d,
+        "within_view": n.depth_view * block(t_view, v, g2),
+        "joint": n.depth_joint * block(t_view + t_lang, 1, t_view + t_lang) + 2 * t_lang * d * d,
+        "upsample": v * g2 * 2 * 9 * (2 * d * c + c + c * 9 * p * p) + v * s * s * 2 * 9,
+        "features": 2 * t_view * d * c,
+    }
+    text_f = n.text_depth * block(t_lang, 1, t_lang)
+    heads = 2 * (3 * v * c * n.head_hidden + n.head_hidden ** 2 + n.head_hidden * r * 3 + 3 * r * r + 4 * n.head_hidden)
+    out = {f"stage_{k}": 2 * x for k, x in stage.items()}  # two stages, same sizes
+    out.update(text=text_f, heads=heads)
+    out["total"] = sum(out.values())
+    return out
+
+
+def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
+    """n observations of a plane at z = 0.8 through 4 cameras around the scene (65,536 points at
+    128x128), random colours and actions inside the bounds."""
+    rng = np.random.default_rng(seed)
+    eyes = np.array([[1.3, 0.0, 1.6], [0.2, 0.9, 1.7], [0.2, -0.9, 1.7], [0.6, 0.0, 1.3]])
+    K = geo.intrinsics(60.0, hw, hw).astype(np.float32)
+    c2w = np.stack([geo.look_at(e, (0.25, 0.0, 0.8)) for e in eyes]).astype(np.float32)
+    u, v = np.meshgrid(np.arange(hw) + 0.5, np.arange(hw) + 0.5)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    depth = np.stack([np.clip((0.8 - c2w[c, 2, 3]) / (rays @ c2w[c, :3, :3].T)[..., 2], 0, None) for c in range(4)])
+    act = np.zeros((n, 9), np.float32)
+    act[:, :3] = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (n, 3))
+    act[:, 3:7] = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (n, 3)))))
+    tok, mask = text.tokenize(["push the maroon button, then the green button"] * n, 16, 1024)
+    return data.Samples(
+        rgb=rng.integers(0, 255, (n, 4, hw, hw, 3), dtype=np.uint8),
+        depth=np.broadcast_to(depth.astype(np.float32), (n, 4, hw, hw)).copy(),
+        intrinsics=np.broadcast_to(K, (n, 4, 3, 3)).copy(), cam2world=np.broadcast_to(c2w, (n, 4, 4, 4)).copy(),
+        proprio=rng.uniform(0, 1, (n, 4)).astype(np.float32), action=act, tokens=tok, token_mask=mask,
+        task=np.zeros(n, np.int32))
+
+
+def _median_time(fn, args, iters: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch=batch, warmup=1))
+    mesh = steplib.make_mesh()
+    state = steplib.replicate(steplib.init_state(cfg), mesh)
+    step = steplib.make_train_step(cfg, mesh, state.params)
+    t0 = time.perf_counter()
+    state, _ = step(state, samples, index)
+    jax.block_until_ready(state)
+    compile_s = time.perf_counter() - t0
+    # The whole step, donated state threaded through.
+    ts = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        state, m = step(state, samples, index)
+        jax.block_until_ready(state)
+        ts.append(time.perf_counter() - t)
+    t_step = statistics.median(ts)
+
+    # Parts, jitted apart (their sum exceeds the fused step a little).
+    idx = jnp.arange(batch) % samples.rgb.shape[0]
+    batch_s = data.gather(samples, idx)
+    keys = jax.random.split(jax.random.PRNGKey(1), batch)
+    prep_fn = jax.jit(jax.vmap(lambda k, s: steplib.prepare_one(k, s, cfg)))
+    prep = prep_fn(keys, batch_s)
+    grad_fn = jax.jit(jax.value_and_grad(lambda p, b, q: steplib.loss_fn(p, b, q, cfg)[0]))
+    opt = steplib.make_optimizer(cfg, state.params)
+    grads = grad_fn(state.params, batch_s, prep)[1]
+    opt_fn = jax.jit(lambda g, s, p: optim.apply_updates(p, opt.update(g, s, p)[0]))
+    fwd = jax.jit(lambda p, b, q: steplib.loss_fn(p, b, q, cfg)[0])
+    xla_flops = None
+    try:
+        ca = fwd.lower(state.params, batch_s, prep).compile().cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        xla_flops = float(ca.get("flops", 0.0)) / batch if ca else None
+    except Exception:  # noqa: BLE001  cost analysis is optional across JAX versions
+        pass
+    parts = {
+        "prepare_views_s": _median_time(prep_fn, (keys, batch_s), iters),
+        "forward_backward_s": _median_time(grad_fn, (state.params, batch_s, prep), iters),
+        "optimizer_s": _median_time(opt_fn, (grads, state.opt_state, state.params), iters),
+    }
+    return {"batch": batch, "step_s": t_step, "samples_per_second": batch / t_step, "compile_s": compile_s,
+            "xla_forward_flops_per_sample": xla_flops, **parts, "final_loss": float(m["total"])}
+
+
+def bench_infer(cfg, batch: int, iters: int, samples) -> dict:
+    params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
+    s = data.gather(samples, jnp.arange(batch) % samples.rgb.shape[0])
+    fn = jax.jit(lambda p, s: policy.act(p, s.rgb, s.depth, s.intrinsics, s.cam2world, s.proprio, s.tokens,
+                                         s.token_mask, cfg.net))
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(params, s))
+    compile_s = time.perf_counter() - t0
+    t = _median_time(fn, (params, s), iters)
+    return {"batch": batch, "latency_s": t, "latency_ms": 1e3 * t, "samples_per_second": batch / t,
+            "compile_s": compile_s}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="paper")
+    ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--batches", default="24,64,128")
+    ap.add_argument("--infer-batches", default="1,512")
+    ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
+    dev = jax.devices()[0]
+    res = {"device": dev.device_kind, "devices": jax.device_count(), "jax": jax.__version__, "config": cfg.name,
+           "net": dataclasses.asdict(cfg.net), "lamb_8bit": cfg.train.lamb_8bit,
+           "params": policy.num_params(policy.init_policy(jax.random.PRNGKey(0), cfg.net))}
+    flops = forward_flops(cfg)
+    res["analytic_forward_flops_per_sample"] = flops
+    peak = peak_flops(dev.device_kind)
+    res["bf16_peak_flops"] = peak
+    n_data = 256
+    samples = steplib.replicate(jax.tree.map(jnp.asarray, synthetic_samples(n_data)), steplib.make_mesh())
+    index = data.TaskIndex(jnp.array([0], jnp.int32), jnp.array([n_data], jnp.int32))
+    out = Path(args.out) if args.out else None
+
+    def save():
+        if out:
+            out.write_text(json.dumps(res, indent=1))
+
+    res["train"] = []
+    for b in [int(x) for x in args.batches.split(",") if x]:
+        r = bench_train(cfg, b, args.iters, samples, index)
+        r["model_flops_per_second"] = 3 * flops["total"] * r["samples_per_second"]
+        r["mfu"] = r["model_flops_per_second"] / peak if peak else None
+        res["train"].append(r)
+        print(json.dumps(r), flush=True)
+        save()
+    res["inference"] = []
+    for b in [int(x) for x in args.infer_batches.split(",") if x]:
+        r = bench_infer(cfg, b, args.iters, samples)
+        res["inference"].append(r)
+        print(json.dumps(r), flush=True)
+        save()
+    print(json.dumps({"device": res["device"], "forward_gflops_per_sample": flops["total"] / 1e9,
+                      "train": [(r["batch"], round(r["samples_per_second"], 1), r["mfu"]) for r in res["train"]],
+                      "inference_ms": [(r["batch"], round(r["latency_ms"], 2)) for r in res["inference"]]}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,184 @@
+"""Functional layers: linear, conv, norms, GEGLU MLP, attention, pre-norm transformer blocks
+stacked for `lax.scan`, and convex upsampling.
+
+Every module is a pair `init_x(key, ...) -> XParams` and `x(params, inputs, ...) -> out`.
+Parameters are float32; `cast(params, dtype)` gives the compute copy (bf16 under mixed
+precision) and every function computes in its inputs' dtype.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Linear(NamedTuple):
+    w: jax.Array  # [D_in, D_out]
+    b: jax.Array  # [D_out]
+
+
+class Conv(NamedTuple):
+    w: jax.Array  # [k, k, C_in, C_out] (HWIO)
+    b: jax.Array  # [C_out]
+
+
+class Norm(NamedTuple):
+    scale: jax.Array  # [D]
+    bias: jax.Array  # [D]
+
+
+class MLP(NamedTuple):
+    """GEGLU feed-forward: x -> W2 (gelu(x W1a) * (x W1b))."""
+
+    w1: Linear  # [D, 2 H]
+    w2: Linear  # [H, D]
+
+
+class Attention(NamedTuple):
+    qkv: Linear  # [D, 3 * heads * head_dim]
+    out: Linear  # [heads * head_dim, D]
+
+
+class Block(NamedTuple):
+    """Pre-norm transformer block; stacked blocks have a leading layer axis on every leaf."""
+
+    norm1: Norm
+    attn: Attention
+    norm2: Norm
+    mlp: MLP
+
+
+def cast(tree, dtype):
+    """Floating leaves of `tree` as `dtype` (the compute copy of float32 parameters)."""
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def init_linear(key: jax.Array, d_in: int, d_out: int, scale: float = 1.0) -> Linear:
+    """Lecun-normal weights (variance scale / d_in), zero bias."""
+    w = jax.random.normal(key, (d_in, d_out), jnp.float32) * jnp.sqrt(scale / d_in)
+    return Linear(w, jnp.zeros((d_out,), jnp.float32))
+
+
+def linear(p: Linear, x: jax.Array) -> jax.Array:
+    """[..., D_in] -> [..., D_out]."""
+    return x @ p.w.astype(x.dtype) + p.b.astype(x.dtype)
+
+
+def init_conv(key: jax.Array, k: int, c_in: int, c_out: int) -> Conv:
+    w = jax.random.normal(key, (k, k, c_in, c_out), jnp.float32) * jnp.sqrt(1.0 / (k * k * c_in))
+    return Conv(w, jnp.zeros((c_out,), jnp.float32))
+
+
+def conv(p: Conv, x: jax.Array, stride: int = 1, padding: str = "SAME") -> jax.Array:
+    """2D convolution, channel-last: [B, H, W, C_in] -> [B, H', W', C_out]."""
+    y = jax.lax.conv_general_dilated(
+        x, p.w.astype(x.dtype), (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    return y + p.b.astype(x.dtype)
+
+
+def init_norm(d: int) -> Norm:
+    return Norm(jnp.ones((d,), jnp.float32), jnp.zeros((d,), jnp.float32))
+
+
+def layer_norm(p: Norm, x: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """Normalise over the last axis (statistics in float32, output in x's dtype)."""
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
+    y = (x32 - mu) * jax.lax.rsqrt(var + eps) * p.scale + p.bias
+    return y.astype(x.dtype)
+
+
+def group_norm(p: Norm, x: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
+    """Group norm over [H, W, C/groups] of channel-last images [B, H, W, C]."""
+    b, h, w, c = x.shape
+    x32 = x.astype(jnp.float32).reshape(b, h, w, groups, c // groups)
+    mu = jnp.mean(x32, axis=(1, 2, 4), keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=(1, 2, 4), keepdims=True)
+    y = ((x32 - mu) * jax.lax.rsqrt(var + eps)).reshape(b, h, w, c) * p.scale + p.bias
+    return y.astype(x.dtype)
+
+
+def init_mlp(key: jax.Array, d: int, hidden: int) -> MLP:
+    k1, k2 = jax.random.split(key)
+    return MLP(init_linear(k1, d, 2 * hidden), init_linear(k2, hidden, d))
+
+
+def mlp(p: MLP, x: jax.Array) -> jax.Array:
+    """GEGLU MLP, [..., D] -> [..., D]."""
+    a, gate = jnp.split(linear(p.w1, x), 2, axis=-1)
+    return linear(p.w2, a * jax.nn.gelu(gate))
+
+
+def init_attention(key: jax.Array, d: int, heads: int, head_dim: int) -> Attention:
+    k1, k2 = jax.random.split(key)
+    return Attention(init_linear(k1, d, 3 * heads * head_dim), init_linear(k2, heads * head_dim, d))
+
+
+def attention(p: Attention, x: jax.Array, heads: int, mask: jax.Array | None = None) -> jax.Array:
+    """Multi-head self-attention, [B, T, D] -> [B, T, D].
+
+    mask: optional bool [B, T] of keys that may be attended to (padding is False).
+    """
+    b, t, _ = x.shape
+    qkv = linear(p.qkv, x).reshape(b, t, 3, heads, -1)  # [B, T, 3, N, H]
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    m = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, T], broadcast over heads, queries
+    y = jax.nn.dot_product_attention(q, k, v, mask=m)  # [B, T, N, H]
+    return linear(p.out, y.reshape(b, t, -1))
+
+
+def init_blocks(key: jax.Array, n: int, d: int, heads: int, head_dim: int, mlp_ratio: int = 4) -> Block:
+    """n pre-norm blocks stacked along a leading axis (for `blocks`' scan)."""
+
+    def one(k):
+        k1, k2 = jax.random.split(k)
+        return Block(init_norm(d), init_attention(k1, d, heads, head_dim), init_norm(d),
+                     init_mlp(k2, d, mlp_ratio * d))
+
+    return jax.vmap(one)(jax.random.split(key, n))
+
+
+def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None) -> jax.Array:
+    """Apply stacked blocks in sequence with `lax.scan` (compile time flat in depth).
+    [B, T, D] -> [B, T, D]."""
+
+    def body(x, bp):
+        x = x + attention(bp.attn, layer_norm(bp.norm1, x), heads, mask)
+        x = x + mlp(bp.mlp, layer_norm(bp.norm2, x))
+        return x, None
+
+    x, _ = jax.lax.scan(body, x, p)
+    return x
+
+
+def convex_upsample(values: jax.Array, mask_logits: jax.Array, ratio: int) -> jax.Array:
+    """Convex upsampling (RAFT): every fine pixel is a softmax-weighted mix of the 3x3 coarse
+    neighbours of its coarse cell.
+
+    values: [B, h, w, C] coarse values; mask_logits: [B, h, w, 9 * ratio^2] weights, the 9
+    neighbours fastest. Returns [B, h * ratio, w * ratio, C].
+    """
+    b, h, w, c = values.shape
+    pad = jnp.pad(values, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    nbrs = jnp.stack([pad[:, i:i + h, j:j + w] for i in range(3) for j in range(3)], axis=3)  # [B, h, w, 9, C]
+    wts = jax.nn.softmax(mask_logits.reshape(b, h, w, ratio, ratio, 9).astype(jnp.float32), axis=-1)
+    fine = jnp.einsum("bhwijn,bhwnc->bhiwjc", wts.astype(values.dtype), nbrs)  # [B, h, r, w, r, C]
+    return fine.reshape(b, h * ratio, w * ratio, c)
+
+
+def stacked_flags(tree):
+    """The params' tree with True on every leaf of a `Block` (stacked along axis 0) and False
+    elsewhere: LAMB's `stacked` argument, for per-layer trust ratios."""
+    if isinstance(tree, Block):
+        return jax.tree.map(lambda _: True, tree)
+    if isinstance(tree, tuple) and hasattr(tree, "_fields"):
+        return type(tree)(*[stacked_flags(x) for x in tree])
+    if isinstance(tree, (tuple, list)):
+        return type(tree)(stacked_flags(x) for x in tree)
+    if isinstance(tree, dict):
+        return {k: stacked_flags(v) for k, v in tree.items()}
+    return False

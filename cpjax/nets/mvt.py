@@ -1,0 +1,139 @@
+"""RVT-2's multi-view transformer (one stage), as pure functions.
+
+views [B, V, S, S, 10] (xyz, rgb, depth, pixel location) and proprioception [B, 4] become
+patch tokens (a 1x1 conv, a p x p stride-p conv, proprioception concatenated to every patch),
+go through within-view attention (each view alone), then joint attention over the language
+tokens and all views' tokens, and come out as
+- one translation heatmap a view, [B, V, S, S] logits, by convex upsampling of the tokens;
+- a coarse feature map a view, [B, V, S/p, S/p, F], that the action heads pool.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cpjax.nets import layers
+
+VIEW_CHANNELS = 10  # xyz (3), rgb (3), depth (1), pixel location (3)
+PROPRIO = 4  # gripper open, two finger widths, keyframe index
+MAX_KEYFRAMES = 25.0  # proprio's keyframe index is scaled by this (episodes have at most 25)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetConfig:
+    """Sizes of the static-view policy. Defaults are the paper's (RVT-2's): 224 views, patch 14
+    (16 x 16 tokens a view), width 512, 8 heads, 4 within-view + 4 joint layers."""
+
+    image_size: int = 224
+    patch: int = 14
+    width: int = 512
+    heads: int = 8
+    depth_view: int = 4
+    depth_joint: int = 4
+    mlp_ratio: int = 4
+    im_channels: int = 64  # per-pixel channels before patchifying, and the heads' feature width
+    text_vocab: int = 1024
+    text_len: int = 16
+    text_depth: int = 2
+    head_hidden: int = 256
+    rot_bins: int = 72  # 5-degree Euler bins (RVT-2)
+    zoom: float = 4.0  # stage 2 renders the cloud scaled by this about stage 1's point
+    bf16: bool = False  # compute in bfloat16 (parameters and optimizer state stay float32)
+
+    @property
+    def tokens(self) -> int:
+        return (self.image_size // self.patch) ** 2
+
+    @property
+    def dtype(self):
+        return jnp.bfloat16 if self.bf16 else jnp.float32
+
+
+class MVTParams(NamedTuple):
+    inp: layers.Conv  # 1x1, 10 -> C
+    inp_norm: layers.Norm
+    patch: layers.Conv  # p x p, stride p, C -> C
+    patch_norm: layers.Norm
+    proprio: layers.Linear  # 4 -> C
+    to_width: layers.Linear  # 2C -> D
+    pos: jax.Array  # [V, N, D]
+    lang: layers.Linear  # D_text -> D
+    view_blocks: layers.Block  # stacked [depth_view, ...]
+    joint_blocks: layers.Block  # stacked [depth_joint, ...]
+    out_norm: layers.Norm
+    feat: layers.Linear  # D -> C, the features the heads read
+    heat1: layers.Conv  # 3x3, D -> C   } RVT-2's ConvexUpSample: low-resolution heat values
+    heat2: layers.Conv  # 3x3, C -> 1   }
+    mask1: layers.Conv  # 3x3, D -> C   } and the upsampling weights, 9 p^2 a coarse cell
+    mask2: layers.Conv  # 3x3, C -> 9 p^2
+
+
+def init_mvt(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> MVTParams:
+    if cfg.image_size % cfg.patch:
+        raise ValueError(f"image_size {cfg.image_size} is not a multiple of patch {cfg.patch}")
+    if cfg.width % cfg.heads:
+        raise ValueError(f"width {cfg.width} is not a multiple of heads {cfg.heads}")
+    ks = jax.random.split(key, 12)
+    c, d, p = cfg.im_channels, cfg.width, cfg.patch
+    hd = d // cfg.heads
+    return MVTParams(
+        inp=layers.init_conv(ks[0], 1, VIEW_CHANNELS, c),
+        inp_norm=layers.init_norm(c),
+        patch=layers.init_conv(ks[1], p, c, c),
+        patch_norm=layers.init_norm(c),
+        proprio=layers.init_linear(ks[2], PROPRIO, c),
+        to_width=layers.init_linear(ks[3], 2 * c, d),
+        pos=0.02 * jax.random.normal(ks[4], (n_views, cfg.tokens, d), jnp.float32),
+        lang=layers.init_linear(ks[5], d, d),
+        view_blocks=layers.init_blocks(ks[6], cfg.depth_view, d, cfg.heads, hd, cfg.mlp_ratio),
+        joint_blocks=layers.init_blocks(ks[7], cfg.depth_joint, d, cfg.heads, hd, cfg.mlp_ratio),
+        out_norm=layers.init_norm(d),
+        feat=layers.init_linear(ks[8], d, c),
+        heat1=layers.init_conv(ks[9], 3, d, c),
+        heat2=layers.init_conv(ks[10], 3, c, 1),
+        mask1=layers.init_conv(ks[11], 3, d, c),
+        mask2=layers.init_conv(jax.random.fold_in(ks[11], 1), 3, c, 9 * p * p),
+    )
+
+
+class MVTOut(NamedTuple):
+    heatmap: jax.Array  # [B, V, S, S] float32 logits
+    feats: jax.Array  # [B, V, S/p, S/p, C] coarse features for the heads
+
+
+def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lang_mask: jax.Array,
+        cfg: NetConfig) -> MVTOut:
+    """One stage. views [B, V, S, S, 10], proprio [B, 4], lang [B, L, D] token features with
+    lang_mask [B, L] (False on padding). Computes in cfg.dtype; outputs float32 heatmaps."""
+    b, v, s, _, ch = views.shape
+    if (s, ch) != (cfg.image_size, VIEW_CHANNELS):
+        raise ValueError(f"views must be [B, V, {cfg.image_size}, {cfg.image_size}, {VIEW_CHANNELS}], got {views.shape}")
+    dt = cfg.dtype
+    p = layers.cast(p, dt)
+    g = s // cfg.patch  # tokens a side
+    with jax.named_scope("patchify"):
+        x = views.reshape(b * v, s, s, ch).astype(dt)  # [B*V, S, S, 10]
+        x = jax.nn.gelu(layers.group_norm(p.inp_norm, layers.conv(p.inp, x), groups=4))
+        x = layers.conv(p.patch, x, stride=cfg.patch, padding="VALID")  # [B*V, g, g, C]
+        x = jax.nn.gelu(layers.group_norm(p.patch_norm, x, groups=4)).reshape(b, v, g * g, -1)
+        pr = proprio.astype(jnp.float32).at[:, 3].divide(MAX_KEYFRAMES).astype(dt)
+        pr = jnp.broadcast_to(layers.linear(p.proprio, pr)[:, None, None], x.shape)
+        x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
+    with jax.named_scope("within_view"):
+        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads).reshape(b, v * g * g, -1)
+    with jax.named_scope("joint"):
+        n_lang = lang.shape[1]
+        xl = jnp.concatenate([layers.linear(p.lang, lang.astype(dt)), x], axis=1)  # [B, L + V*N, D]
+        mask = jnp.concatenate([lang_mask, jnp.ones((b, v * g * g), bool)], axis=1)
+        x = layers.blocks(p.joint_blocks, xl, cfg.heads, mask)[:, n_lang:]
+        x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
+    with jax.named_scope("upsample"):
+        low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]
+        wts = 0.1 * layers.conv(p.mask2, jax.nn.gelu(layers.conv(p.mask1, x)))  # RVT-2's mask scale 0.1
+        heat = layers.convex_upsample(low, wts, cfg.patch)  # [B*V, S, S, 1]
+    feats = layers.linear(p.feat, x).reshape(b, v, g, g, -1)
+    return MVTOut(heat.reshape(b, v, s, s).astype(jnp.float32), feats)

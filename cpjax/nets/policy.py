@@ -1,0 +1,126 @@
+"""The static-view policy (RVT-2, the paper's variant A): two MVT stages, the instruction
+encoder and the action heads, joined to the point-cloud renderer.
+
+    observation -> fused cloud (cube frame) -> 3 orthographic views -> stage 1 -> heatmaps
+      -> 3D point p1 -> 3 views zoomed x4 about p1 -> stage 2 -> heatmaps -> point p2
+      -> features pooled at p2 -> rotation (x, y | x, z | x, y), gripper, collision
+
+Stage 1 predicts translation only. While training, stage 2 is centred on the true point plus
+uniform noise (RVT-2) and its local features are read at the true point; at inference both
+come from the predictions. Everything is written for a batch [B, ...] of one sample each.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cpjax import geometry as geo
+from cpjax.nets import heads as headlib
+from cpjax.nets import layers, mvt, text
+from cpjax.nets.mvt import NetConfig
+from cpjax.render import cameras as camlib
+from cpjax.render import cloud as cl
+from cpjax.render import heatmap as hmlib
+from cpjax.render import views as viewlib
+
+N_VIEWS = 3
+
+
+class PolicyParams(NamedTuple):
+    text: text.TextParams
+    stage1: mvt.MVTParams
+    stage2: mvt.MVTParams
+    heads: headlib.HeadParams
+
+
+def init_policy(key: jax.Array, cfg: NetConfig) -> PolicyParams:
+    k_text, k1, k2, k_heads = jax.random.split(key, 4)
+    return PolicyParams(
+        text=text.init_text(k_text, cfg.text_vocab, cfg.text_len, cfg.width, cfg.text_depth, cfg.heads),
+        stage1=mvt.init_mvt(k1, cfg, N_VIEWS),
+        stage2=mvt.init_mvt(k2, cfg, N_VIEWS),
+        heads=headlib.init_heads(k_heads, cfg, N_VIEWS),
+    )
+
+
+def num_params(params) -> int:
+    return sum(int(x.size) for x in jax.tree.leaves(params))
+
+
+def decay_mask(params: PolicyParams):
+    """Weight decay on matrices, kernels and embeddings, not on biases and norms (a leaf of a
+    stacked block has one more axis)."""
+    return jax.tree.map(lambda x, s: x.ndim >= (3 if s else 2), params, layers.stacked_flags(params))
+
+
+# --- views ------------------------------------------------------------------------------------
+
+
+def stage1_views(cloud: cl.Cloud, cfg: NetConfig) -> jax.Array:
+    """Stage 1's input [3, S, S, 10] of one cube-frame cloud."""
+    return viewlib.static_views(cloud.xyz, cloud.rgb, cloud.valid, cfg.image_size).images
+
+
+def stage2_views(cloud: cl.Cloud, centre: jax.Array, cfg: NetConfig):
+    """(stage 2's cameras, its input [3, S, S, 10]): the static views zoomed about `centre`."""
+    cams, v = viewlib.zoomed_views(camlib.static_cameras(cfg.image_size), cloud.xyz, cloud.rgb, cloud.valid,
+                                   centre, cfg.zoom)
+    return cams, v.images
+
+
+# --- forward ----------------------------------------------------------------------------------
+
+
+def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetConfig) -> jax.Array:
+    """Instruction token features [B, L, D]."""
+    return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype)
+
+
+class TrainOut(NamedTuple):
+    heat1: jax.Array  # [B, 3, S, S] logits
+    heat2: jax.Array  # [B, 3, S, S]
+    head: headlib.HeadOut
+
+
+def forward_train(params: PolicyParams, views1, views2, proprio, tokens, mask, uv2, rot_bins,
+                  cfg: NetConfig) -> TrainOut:
+    """Both stages with teacher forcing. views [B, 3, S, S, 10]; uv2 [B, 3, 2] the true point's
+    pixels in stage 2's views; rot_bins [B, 3] the true bins."""
+    lang = encode(params, tokens, mask, cfg)
+    o1 = mvt.mvt(params.stage1, views1, proprio, lang, mask, cfg)
+    o2 = mvt.mvt(params.stage2, views2, proprio, lang, mask, cfg)
+    pooled = headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch)
+    return TrainOut(o1.heatmap, o2.heatmap, headlib.heads(params.heads, pooled, cfg, rot_bins))
+
+
+def _point(cams, heat):
+    prob = jax.nn.softmax(heat.reshape(heat.shape[0], -1), -1).reshape(heat.shape)
+    return hmlib.heatmaps_to_point(cams, prob)[0]
+
+
+def act(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> jax.Array:
+    """Keypose actions [B, 9] (world translation, quaternion wxyz, gripper open, ignore
+    collision) for a batch of observations (images [B, 4, H, W, ...])."""
+    cams1 = camlib.static_cameras(cfg.image_size)
+    clouds = jax.vmap(lambda *o: cl.to_cube(cl.fuse(*o)))(rgb, depth, intrinsics, cam2world)
+    views1 = jax.vmap(lambda c: stage1_views(c, cfg))(clouds)
+    lang = encode(params, tokens, mask, cfg)
+    o1 = mvt.mvt(params.stage1, views1, proprio, lang, mask, cfg)
+    p1 = jax.vmap(lambda h: _point(cams1, h))(o1.heatmap)  # [B, 3] cube
+    cams2, views2 = jax.vmap(lambda c, p: stage2_views(c, p, cfg))(clouds, p1)
+    o2 = mvt.mvt(params.stage2, views2, proprio, lang, mask, cfg)
+    p2 = jax.vmap(_point)(cams2, o2.heatmap)
+    uv2 = jax.vmap(hmlib.project_point)(cams2, p2)[0]  # [B, 3, 2]
+    h = headlib.heads(params.heads, headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch), cfg)
+    bins = jnp.argmax(h.rot, -1)  # [B, 3]
+    quat = geo.euler_bins_to_quat(bins, cfg.rot_bins)
+    grip = jnp.argmax(h.gripper, -1).astype(jnp.float32)
+    coll = jnp.argmax(h.collision, -1).astype(jnp.float32)
+    return jnp.concatenate([cl.denormalise(p2), quat, grip[:, None], coll[:, None]], -1)
+
+
+__all__ = ["PolicyParams", "TrainOut", "act", "decay_mask", "encode", "forward_train", "init_policy", "num_params",
+           "stage1_views", "stage2_views"]

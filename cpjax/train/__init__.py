@@ -1,0 +1,1 @@
+"""Training: demos, the jitted train step, checkpoints, evaluation sweeps (`python -m cpjax.train`)."""

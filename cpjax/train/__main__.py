@@ -1,0 +1,222 @@
+"""`python -m cpjax.train`: the whole pipeline in one command.
+
+    python -m cpjax.train [--config cpu_tiny|gpu_small|paper] [--set section.field=value ...]
+                          [--out runs/NAME] [--data DIR] [--resume] [--no-eval] [--video N]
+
+1. demos: the config's tasks x train.episodes expert demonstrations, generated into
+   data/demos/<hash of tasks, count, seed and simulator config> unless already there;
+2. training: train.steps jitted steps, metrics.jsonl and an atomic checkpoint in --out;
+3. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
+   results.json and results.md (a Markdown table) in --out, the table on stdout, then one
+   last line of JSON with the timings.
+
+Bad input (unknown preset, field, task or variant, malformed value, a missing or corrupt
+dataset shard, a checkpoint from another config) prints one line naming it and exits 2; a
+non-finite loss stops training with a diagnostic and exit 3, keeping the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+EXIT_BAD_INPUT, EXIT_DIVERGED = 2, 3
+
+
+class BadInput(Exception):
+    """A user error: one line, exit code 2."""
+
+
+def _config(name: str, overrides: list[str]):
+    from cpjax import config as cfgmod
+
+    try:
+        cfg = cfgmod.apply_overrides(cfgmod.preset(name), overrides)
+    except cfgmod.ConfigError as e:
+        raise BadInput(str(e)) from None
+    _check_tasks(cfg.train.task_list)
+    return cfg
+
+
+def _check_tasks(tasks):
+    from cpjax.sim.tasks import get_task
+
+    if not tasks:
+        raise BadInput("no task given: train.tasks needs at least one name")
+    for t in tasks:
+        try:
+            get_task(t)
+        except ValueError as e:
+            raise BadInput(str(e)) from None
+
+
+def config_from_checkpoint(ckpt: Path):
+    """The Config a checkpoint was trained with (its preset plus every field as an override)."""
+    from cpjax import config as cfgmod
+    from cpjax.train import checkpoint
+
+    try:
+        meta = checkpoint.read_meta(ckpt)
+    except checkpoint.CheckpointError as e:
+        raise BadInput(str(e)) from None
+    flat = meta["config"]
+    sets = [f"{k}={v}" for k, v in flat.items() if k != "name"]
+    try:
+        return cfgmod.apply_overrides(cfgmod.preset(flat.get("name", "")), sets)
+    except cfgmod.ConfigError as e:
+        raise BadInput(f"{ckpt}: {e}") from None
+
+
+def _write_results(out: Path, results: dict, videos: dict, fps: int = 2):
+    from cpjax.sim import media
+    from cpjax.train.evaluate import markdown_table
+
+    table = markdown_table(results)
+    tmp = out / ".results.json.tmp"
+    tmp.write_text(json.dumps(results, indent=1, sort_keys=True))
+    tmp.replace(out / "results.json")
+    (out / "results.md").write_text(table + "\n")
+    for task, clips in videos.items():
+        (out / "videos").mkdir(exist_ok=True)
+        for j, frames in enumerate(clips):
+            media.write_mp4(out / "videos" / f"{task}_{j}.mp4", frames, fps=fps)
+    return table
+
+
+def _eval_progress(task, seconds):
+    sys.stderr.write(f"evaluate {task}: {seconds:.1f}s\n")
+
+
+def cmd_train(args) -> int:
+    cfg = _config(args.config, args.set)
+    import jax
+
+    from cpjax.train import checkpoint, data, loop
+    from cpjax.train.evaluate import evaluate
+
+    tasks = cfg.train.task_list
+    out = Path(args.out or f"runs/{cfg.name}")
+    t0 = time.time()
+    data_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(
+        tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim)
+    counts = {}
+
+    def demo_progress(task, n):
+        counts[task] = counts.get(task, 0) + n
+        sys.stderr.write(f"\rdemos {task}: {counts[task]}/{cfg.train.episodes} ({time.time() - t0:.0f}s) ")
+        sys.stderr.flush()
+
+    from cpjax.sim import dataset
+
+    try:
+        data.ensure_demos(data_dir, tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim, demo_progress)
+    except dataset.DatasetError as e:
+        raise BadInput(str(e)) from None
+    if counts:
+        sys.stderr.write("\n")
+    t_demos = time.time() - t0
+    try:
+        res = loop.train(cfg, data_dir, out, resume=args.resume)
+    except (data.DataError, checkpoint.CheckpointError) as e:
+        raise BadInput(str(e)) from None
+    except loop.TrainError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_DIVERGED
+    t_train = time.time() - t0 - t_demos
+    report = {"config": cfg.name, "out": str(out), "data": str(data_dir), "device": jax.devices()[0].device_kind,
+              "devices": jax.device_count(), "steps": res.steps, "demo_seconds": round(t_demos, 1),
+              "train_seconds": round(t_train, 1), "train_samples_per_second": round(res.samples_per_second, 1),
+              "final_loss": res.last.get("total")}
+    if not args.no_eval:
+        results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
+                                   _eval_progress)
+        print(_write_results(out, results, videos))
+        report["eval_seconds"] = round(time.time() - t0 - t_demos - t_train, 1)
+        report["success"] = {k: r["success_mean"] for k, r in results.items()}
+        report["average_success"] = sum(report["success"].values()) / len(results)
+    report["total_seconds"] = round(time.time() - t0, 1)
+    print(json.dumps(report))
+    return 0
+
+
+def run_evaluate_cli(argv=None) -> int:
+    """`python -m cpjax.train.evaluate --ckpt DIR ...` (see cpjax/train/evaluate.py)."""
+    p = argparse.ArgumentParser(prog="python -m cpjax.train.evaluate", description="evaluate a checkpoint")
+    p.add_argument("--ckpt", required=True, help="a checkpoint directory (RUN/checkpoint) or a run directory")
+    p.add_argument("--tasks", default=None, help="comma-separated (default: the tasks it was trained on)")
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--video", type=int, default=0, help="write this many rollouts a task as mp4")
+    p.add_argument("--out", default=None, help="where results go (default: the run directory)")
+    args = p.parse_args(argv)
+    from cpjax._cache import enable_compile_cache
+
+    enable_compile_cache()
+    try:
+        return _evaluate(args)
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _evaluate(args) -> int:
+    import jax
+
+    from cpjax.train import checkpoint, loop
+    from cpjax.train.evaluate import evaluate
+    from cpjax.train.step import init_state
+
+    ckpt = Path(args.ckpt)
+    if (ckpt / loop.CKPT_NAME / "meta.json").exists():
+        ckpt = ckpt / loop.CKPT_NAME
+    cfg = config_from_checkpoint(ckpt)
+    tasks = tuple(t.strip() for t in (args.tasks or cfg.train.tasks).split(",") if t.strip())
+    _check_tasks(tasks)
+    episodes = args.episodes or cfg.eval.episodes
+    seeds = args.seeds or cfg.eval.seeds
+    if episodes < 1 or seeds < 1 or args.video < 0:
+        raise BadInput(f"--episodes and --seeds must be >= 1 and --video >= 0, got {episodes}, {seeds}, {args.video}")
+    try:
+        state = checkpoint.restore(ckpt, init_state(cfg), cfg)
+    except checkpoint.CheckpointError as e:
+        raise BadInput(str(e)) from None
+    t0 = time.time()
+    results, videos = evaluate(state.params, cfg, tasks, episodes, seeds, args.video, _eval_progress)
+    out = Path(args.out) if args.out else ckpt.parent
+    out.mkdir(parents=True, exist_ok=True)
+    print(_write_results(out, results, videos))
+    n = episodes * seeds * len(tasks)
+    dt = time.time() - t0
+    print(json.dumps({"ckpt": str(ckpt), "episodes": n, "seconds": round(dt, 1), "episodes_per_second": round(n / dt, 2),
+                      "device": jax.devices()[0].device_kind,
+                      "average_success": sum(r["success_mean"] for r in results.values()) / len(results)}))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cpjax.train", description=__doc__.split("\n")[0])
+    p.add_argument("--config", default="cpu_tiny", help="preset: cpu_tiny (default), gpu_small, paper")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override, e.g. train.steps=50")
+    p.add_argument("--out", default=None, help="run directory (default runs/<config>)")
+    p.add_argument("--data", default=None, help="demo dataset directory (generated there if absent)")
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument("--no-eval", action="store_true", help="skip the evaluation sweep")
+    p.add_argument("--video", type=int, default=0, help="write this many evaluation rollouts a task as mp4")
+    args = p.parse_args(argv)
+    from cpjax._cache import enable_compile_cache
+
+    enable_compile_cache()
+    try:
+        return cmd_train(args)
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
+
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""Training data: expert demos generated (and cached) on disk, flattened into keyframe samples
+that live on the device, and task-uniform batches drawn inside the jitted step.
+
+A sample is one keyframe of one demo: what the four cameras saw before it, proprioception, the
+instruction's tokens and the expert's next keypose. Drawing batches on the device from the
+train state's key keeps the whole step pure, so a resumed run draws the same batches.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpjax.nets import text
+
+SAMPLE_FIELDS = ("rgb", "depth", "intrinsics", "cam2world", "proprio", "action")
+
+
+class DataError(ValueError):
+    """A dataset that is missing, corrupt or does not hold what the config asks for."""
+
+
+class Samples(NamedTuple):
+    """N keyframe samples (a batch when N = B)."""
+
+    rgb: jax.Array  # uint8 [N, 4, H, W, 3]
+    depth: jax.Array  # float32 [N, 4, H, W]
+    intrinsics: jax.Array  # [N, 4, 3, 3]
+    cam2world: jax.Array  # [N, 4, 4, 4]
+    proprio: jax.Array  # [N, 4]
+    action: jax.Array  # [N, 9]: translation, quaternion (w, x, y, z), gripper open, ignore collision
+    tokens: jax.Array  # int32 [N, L]
+    token_mask: jax.Array  # bool [N, L]
+    task: jax.Array  # int32 [N], index into the config's task list
+
+
+class TaskIndex(NamedTuple):
+    """Where each task's samples sit: samples[starts[t] : starts[t] + counts[t]]."""
+
+    starts: jax.Array  # int32 [T]
+    counts: jax.Array  # int32 [T]
+
+
+def demo_key(tasks: tuple[str, ...], episodes: int, seed: int, sim) -> str:
+    """A short hash naming the demos of this (tasks, count, seed, simulator config)."""
+    blob = json.dumps({"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def ensure_demos(root: str | os.PathLike, tasks: tuple[str, ...], episodes: int, seed: int, sim, progress=None) -> Path:
+    """The dataset directory for these demos, generating it first if it does not exist.
+
+    Task i's episodes use seed `seed + 1000 * i`, as `python -m cpjax.sim generate` does, so the
+    same tasks give the same demos either way. Impure (simulation and file I/O).
+    """
+    from cpjax.sim import dataset, generate
+    from cpjax.sim.tasks import get_task
+
+    path = Path(root)
+    if (path / dataset.MANIFEST_NAME).exists():
+        return path
+    meta = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)}
+    with dataset.DatasetWriter(path, meta=json.loads(json.dumps(meta, default=str))) as w:
+        for i, name in enumerate(tasks):
+            task = get_task(name)
+            for shard in generate.demo_shards(task, sim, episodes, seed=seed + 1000 * i):
+                w.add_shard(task.name, shard)
+                if progress is not None:
+                    progress(task.name, len(shard["success"]))
+    return path
+
+
+def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int, text_vocab: int,
+                 successful_only: bool = True) -> tuple[Samples, TaskIndex]:
+    """Every keyframe of every (successful) demo of `tasks`, as host arrays, grouped by task.
+
+    Padding keyframes (index >= the demo's keyframe count) are dropped. Raises DataError naming
+    the dataset, task or shard when something is missing or fails its checksum.
+    """
+    from cpjax.sim import dataset
+
+    parts, starts, counts = [], [], []
+    n = 0
+    for t, name in enumerate(tasks):
+        try:
+            d = dataset.load_task(root, name)
+        except dataset.DatasetError as e:
+            raise DataError(str(e)) from None
+        except (OSError, ValueError, KeyError) as e:
+            raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
+        missing = [f for f in SAMPLE_FIELDS + ("n_keyframes", "instruction", "success") if f not in d]
+        if missing:
+            raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
+        e, k = d["action"].shape[:2]
+        keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
+        if successful_only:
+            keep &= d["success"][:, None]
+        ep, kf = np.nonzero(keep)
+        if len(ep) == 0:
+            raise DataError(f"{root}: no successful demo of {name!r} to learn from")
+        try:
+            tok, mask = text.tokenize([str(s) for s in d["instruction"]], text_len, text_vocab)
+        except ValueError as e:
+            raise DataError(f"{root}: {name}: {e}") from None
+        parts.append(Samples(
+            rgb=d["rgb"][ep, kf], depth=d["depth"][ep, kf], intrinsics=d["intrinsics"][ep, kf],
+            cam2world=d["cam2world"][ep, kf], proprio=d["proprio"][ep, kf].astype(np.float32),
+            action=d["action"][ep, kf].astype(np.float32), tokens=tok[ep], token_mask=mask[ep],
+            task=np.full(len(ep), t, np.int32)))
+        starts.append(n)
+        counts.append(len(ep))
+        n += len(ep)
+    samples = Samples(*[np.concatenate(f) for f in zip(*parts)])
+    return samples, TaskIndex(np.asarray(starts, np.int32), np.asarray(counts, np.int32))
+
+
+def draw(key: jax.Array, index: TaskIndex, batch: int) -> jax.Array:
+    """Sample indices int32 [batch]: a task uniformly, then one of its samples uniformly."""
+    k_task, k_item = jax.random.split(key)
+    t = jax.random.randint(k_task, (batch,), 0, index.counts.shape[0])
+    u = jax.random.uniform(k_item, (batch,))
+    return index.starts[t] + jnp.minimum((u * index.counts[t]).astype(jnp.int32), index.counts[t] - 1)
+
+
+def gather(samples: Samples, idx: jax.Array) -> Samples:
+    """samples[idx] on every field."""
+    return jax.tree.map(lambda x: x[idx], samples)

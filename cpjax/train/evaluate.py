@@ -1,0 +1,146 @@
+"""Evaluation sweeps: the policy in the loop of batched MJX rollouts.
+
+For each task, every episode of every seed runs in one jitted batch (vmap over environments
+on accelerators, `lax.map` on the CPU): observe the 4 cameras -> policy -> keypose ->
+executor -> success check, for at most `max_steps` keyframe steps. An episode ends when the
+task succeeds or an action fails (unreachable pose); the loop ends when every episode has.
+Episode i of seed s of task t gets key fold_in(PRNGKey(eval.seed + 1000 s + t), i).
+
+    python -m cpjax.train.evaluate --ckpt DIR [--tasks T1,T2] [--episodes 25] [--seeds 3] [--video N]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpjax.nets import policy, text
+from cpjax.sim import rollout
+from cpjax.sim.generate import episode_keys
+from cpjax.sim.scene import CAMERA_NAMES
+
+
+class EvalOut(NamedTuple):
+    success: jax.Array  # bool [E]
+    steps: jax.Array  # int32 [E] keyframe steps taken
+    failed: jax.Array  # bool [E] an action failed
+    frames: jax.Array | None  # uint8 [max_steps + 1, E, H, W, 3] front camera, or None
+
+
+def rollout_config(cfg) -> rollout.RolloutConfig:
+    ctrl = dataclasses.replace(cfg.sim.control, record_every=0)  # no wrist frames while evaluating
+    return rollout.RolloutConfig(control=ctrl, render=True, record_wrist=False, shadows=cfg.sim.shadows)
+
+
+@functools.lru_cache(maxsize=None)
+def eval_fn(world, task, cfg, video: bool = False):
+    """Jitted (params, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut."""
+    rc = rollout_config(cfg)
+    net, max_steps = cfg.net, cfg.eval.max_steps
+    front = CAMERA_NAMES.index("front")
+    on = rollout.batched
+
+    def run(params, keys, variations, tokens, mask):
+        e = keys.shape[0]
+        st = on(lambda k, v: rollout.reset(world, task, k, v))(keys, variations)
+        s = world.cfg.image_size
+        frames = jnp.zeros((max_steps + 1, e, s, s, 3), jnp.uint8) if video else jnp.zeros((), jnp.uint8)
+
+        def cond(c):
+            i, _, done, *_ = c
+            return (i < max_steps) & ~jnp.all(done)
+
+        def body(c):
+            i, st, done, succ, n, frames = c
+            ob = on(lambda x: rollout.observe(world, x, rc))(st)
+            if video:
+                frames = frames.at[i].set(ob.rgb[:, front])
+            action = policy.act(params, ob.rgb, ob.depth, ob.intrinsics, ob.cam2world, ob.proprio, tokens, mask, net)
+            new, _ = on(lambda x, a: rollout.step(world, task, x, a, rc))(st, action)
+            ok = on(lambda x: task.success(world, x.d, x.ep))(new)
+            keep = lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
+            st = jax.tree.map(keep, new, st)
+            n = n + (~done).astype(jnp.int32)
+            succ = succ | (ok & ~done)
+            done = done | ok | new.failed
+            return i + 1, st, done, succ, n, frames
+
+        zeros = jnp.zeros(e, bool)
+        c = (jnp.int32(0), st, zeros, zeros, jnp.zeros(e, jnp.int32), frames)
+        i, st, done, succ, n, frames = jax.lax.while_loop(cond, body, c)
+        if video:
+            last = on(lambda x: rollout.observe(world, x, rc))(st)
+            frames = frames.at[i].set(last.rgb[:, front])
+        return EvalOut(succ, n, st.failed, frames if video else None)
+
+    return jax.jit(run)
+
+
+def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None):
+    """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
+    first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
+
+    Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
+    batch of E = episodes x seeds.
+    """
+    from cpjax.sim.tasks import get_task
+
+    results, videos = {}, {}
+    for ti, name in enumerate(tasks):
+        task = get_task(name)
+        world = task.world(cfg.sim.scene)
+        ks, vs = zip(*[episode_keys(cfg.eval.seed + 1000 * s + ti, task, 0, episodes) for s in range(seeds)])
+        keys, variations = jnp.concatenate(ks), jnp.concatenate(vs)
+        instr = [task.instruction(int(v)) for v in np.asarray(variations)]
+        tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
+        t0 = time.time()
+        out = jax.device_get(eval_fn(world, task, cfg, video > 0)(params, keys, variations, jnp.asarray(tok),
+                                                                 jnp.asarray(mask)))
+        dt = time.time() - t0
+        succ = np.asarray(out.success).reshape(seeds, episodes)
+        per_seed = succ.mean(axis=1)
+        var = np.asarray(variations)
+        per_var = {int(v): {"episodes": int((var == v).sum()), "success": float(succ.reshape(-1)[var == v].mean())}
+                   for v in np.unique(var)}
+        results[name] = {
+            "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
+            "per_seed": [float(x) for x in per_seed], "episodes": episodes, "seeds": seeds,
+            "mean_steps": float(np.mean(out.steps)), "failed_actions": int(np.sum(out.failed)),
+            "per_variation": per_var, "seconds": round(dt, 2),
+        }
+        if video > 0:
+            f = np.asarray(out.frames)  # [T + 1, E, H, W, 3]
+            steps = np.asarray(out.steps)
+            videos[name] = [f[: steps[j] + 1, j] for j in range(min(video, f.shape[1]))]
+        if progress is not None:
+            progress(name, dt)
+    return results, videos
+
+
+def markdown_table(results: dict) -> str:
+    """Success per task, mean +- std over seeds, in percent, and the average."""
+    lines = ["| task | success (%) | seeds x episodes |", "|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {100 * r['success_mean']:.1f} +- {100 * r['success_std']:.1f} | "
+                     f"{r['seeds']} x {r['episodes']} |")
+    if results:
+        avg = np.mean([r["success_mean"] for r in results.values()])
+        lines.append(f"| **average** | **{100 * avg:.1f}** | |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from cpjax.train.__main__ import run_evaluate_cli
+
+    return run_evaluate_cli(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

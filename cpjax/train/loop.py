@@ -1,0 +1,111 @@
+"""The training loop: a thin Python loop around the one jitted step that only logs, checkpoints
+and guards against non-finite losses (impure: file I/O and terminal output)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from cpjax.train import checkpoint, data
+from cpjax.train.step import TrainState, init_state, make_mesh, make_train_step, replicate
+
+CKPT_NAME = "checkpoint"
+METRICS_NAME = "metrics.jsonl"
+
+
+class TrainError(RuntimeError):
+    """Training stopped: a non-finite loss or gradient (the last good checkpoint is kept)."""
+
+
+class TrainResult(NamedTuple):
+    state: TrainState
+    steps: int
+    seconds: float  # wall time of the loop (compilation included)
+    samples_per_second: float  # after the first (compiling) step
+    last: dict
+
+
+class Progress:
+    """A one-line progress bar with loss and ETA on stderr (impure)."""
+
+    def __init__(self, total: int, start: int = 0, enabled: bool = True):
+        self.total, self.start, self.t0, self.enabled = total, start, time.time(), enabled
+
+    def show(self, step: int, note: str):
+        if not self.enabled:
+            return
+        el = time.time() - self.t0
+        frac = (step - self.start) / max(self.total - self.start, 1)
+        eta = el / frac - el if frac > 0 else 0.0
+        bar = "#" * int(30 * step / max(self.total, 1))
+        sys.stderr.write(f"\rtrain [{bar:30s}] {step}/{self.total} {note} {el:6.1f}s eta {eta:6.1f}s ")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _scalars(m: dict) -> dict:
+    return {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in jax.device_get(m).items()}
+
+
+def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True) -> TrainResult:
+    """Train `cfg` on the demos in `data_dir`; checkpoints and metrics.jsonl go to `out_dir`.
+
+    resume: continue from out_dir/checkpoint (which must come from the same config, but for
+    the step count and logging); the continued run equals an uninterrupted one bit for bit.
+    Raises data.DataError, checkpoint.CheckpointError, TrainError.
+    """
+    out = Path(out_dir)
+    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    mesh = make_mesh()
+    state = init_state(cfg)
+    ckpt = out / CKPT_NAME
+    if resume:
+        state = checkpoint.restore(ckpt, state, cfg)
+    elif ckpt.exists():
+        raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    state = replicate(state, mesh)
+    samples, index = replicate(samples, mesh), replicate(index, mesh)
+    step_fn = make_train_step(cfg, mesh, state.params)
+
+    start = int(state.step)
+    total = cfg.train.steps
+    bar = Progress(total, start, progress)
+    t0 = time.time()
+    t_first, last = None, {}
+    with open(out / METRICS_NAME, "a") as log:
+        for i in range(start, total):
+            state, metrics = step_fn(state, samples, index)
+            if t_first is None:
+                jax.block_until_ready(state.step)
+                t_first = time.time()
+            done = i + 1
+            if done % cfg.train.log_every == 0 or done == total:
+                last = _scalars(metrics)
+                if not last["finite"]:
+                    bar.close()
+                    bad = sorted(k for k, v in last.items() if isinstance(v, float) and not math.isfinite(v))
+                    raise TrainError(f"non-finite training step {int(state.step) + 1}: {', '.join(bad) or 'loss'} "
+                                     f"= {', '.join(str(last[k]) for k in bad)}; stopped, the last good checkpoint "
+                                     f"is {ckpt if ckpt.exists() else 'none (none was written yet)'}")
+                log.write(json.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
+                log.flush()
+                bar.show(done, f"loss {last['total']:.3f}")
+            if done % cfg.train.ckpt_every == 0 or done == total:
+                checkpoint.save(ckpt, state, cfg)
+    bar.close()
+    jax.block_until_ready(state)
+    dt = time.time() - t0
+    n_after = total - start - 1
+    sps = n_after * cfg.train.batch / (time.time() - t_first) if (t_first and n_after > 0) else 0.0
+    return TrainResult(state, total - start, dt, sps, last)

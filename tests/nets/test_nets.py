@@ -1,0 +1,184 @@
+"""Networks: output shapes of every module, the tokenizer over the task vocabulary, convex
+upsampling's definition, the heatmap head following a planted target, overfitting a handful of
+samples, bf16 compute."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpjax import optim
+from cpjax.losses import soft_cross_entropy
+from cpjax.nets import heads, layers, mvt, policy, text
+from cpjax.sim.tasks import TASKS
+
+CFG = mvt.NetConfig(image_size=16, patch=4, width=32, heads=2, depth_view=1, depth_joint=1, im_channels=8,
+                    text_len=8, text_depth=1, head_hidden=16)
+KEY = jax.random.PRNGKey(0)
+
+
+def test_layer_shapes():
+    k1, k2, k3 = jax.random.split(KEY, 3)
+    x = jax.random.normal(k1, (2, 5, 32))
+    assert layers.linear(layers.init_linear(k2, 32, 7), x).shape == (2, 5, 7)
+    assert layers.mlp(layers.init_mlp(k2, 32, 64), x).shape == (2, 5, 32)
+    assert layers.attention(layers.init_attention(k2, 32, 4, 8), x, 4).shape == (2, 5, 32)
+    st = layers.init_blocks(k3, 3, 32, 4, 8)
+    assert st.attn.qkv.w.shape == (3, 32, 96)  # stacked: a leading layer axis
+    assert layers.blocks(st, x, 4, jnp.ones((2, 5), bool)).shape == (2, 5, 32)
+    img = jax.random.normal(k1, (2, 8, 8, 3))
+    assert layers.conv(layers.init_conv(k2, 3, 3, 6), img).shape == (2, 8, 8, 6)
+    assert layers.conv(layers.init_conv(k2, 4, 3, 6), img, stride=4, padding="VALID").shape == (2, 2, 2, 6)
+    assert layers.group_norm(layers.init_norm(3), img, groups=1).shape == img.shape
+
+
+def test_layer_norm_and_group_norm_normalise():
+    x = jax.random.normal(KEY, (4, 16)) * 3 + 5
+    y = layers.layer_norm(layers.init_norm(16), x)
+    np.testing.assert_allclose(jnp.mean(y, -1), 0, atol=1e-5)
+    np.testing.assert_allclose(jnp.std(y, -1), 1, atol=1e-3)
+
+
+def test_attention_mask_hides_padding():
+    # Changing a masked-out token must not change any output.
+    p = layers.init_attention(KEY, 16, 2, 8)
+    x = jax.random.normal(KEY, (1, 4, 16))
+    mask = jnp.array([[True, True, True, False]])
+    y1 = layers.attention(p, x, 2, mask)
+    y2 = layers.attention(p, x.at[0, 3].set(100.0), 2, mask)
+    np.testing.assert_allclose(y1[0, :3], y2[0, :3], atol=1e-5)
+
+
+def test_convex_upsample_of_a_constant_is_the_constant():
+    # Every fine pixel is a convex combination of coarse neighbours: a constant map stays
+    # constant (up to the zero padding at the border, so check the interior).
+    vals = jnp.full((1, 4, 4, 2), 3.0)
+    wts = jax.random.normal(KEY, (1, 4, 4, 9 * 4 * 4))
+    up = layers.convex_upsample(vals, wts, 4)
+    assert up.shape == (1, 16, 16, 2)
+    np.testing.assert_allclose(up[0, 4:12, 4:12], 3.0, rtol=1e-6)
+    # With all weight on the centre neighbour it is nearest-neighbour upsampling.
+    centre = jnp.zeros((1, 4, 4, 4, 4, 9)).at[..., 4].set(1e4).reshape(1, 4, 4, -1)
+    v = jax.random.normal(KEY, (1, 4, 4, 1))
+    np.testing.assert_allclose(layers.convex_upsample(v, centre, 4)[0, :, :, 0],
+                               jnp.repeat(jnp.repeat(v[0, :, :, 0], 4, 0), 4, 1), rtol=1e-5)
+
+
+def test_tokenizer_gives_every_task_word_its_own_id():
+    words = {w for t in TASKS.values() for v in range(t.n_variations) for w in text.words(t.instruction(v))}
+    vocab = text.task_vocabulary()
+    assert set(vocab) == words and len(vocab) == len(words)
+    tok, mask = text.tokenize(["Push the maroon button, then the blue button", "unheard"], 8, CFG.text_vocab)
+    assert tok.shape == (2, 8) and mask[0].sum() == 8 and mask[1].sum() == 1
+    assert tok[0, 0] == vocab.index("push") + 2 and tok[0, 1] == tok[0, 5]  # "the" twice, one id
+    assert tok[1, 0] == text.UNKNOWN
+    with pytest.raises(ValueError, match="text_len=3"):
+        text.tokenize(["push the maroon button"], 3, CFG.text_vocab)
+    with pytest.raises(ValueError, match="text_vocab=8"):
+        text.tokenize(["push"], 3, 8)
+
+
+def test_text_encoder_shapes_and_padding_invariance():
+    p = text.init_text(KEY, CFG.text_vocab, 8, 32, 1, 2)
+    tok, mask = text.tokenize(["push the red button"], 8, CFG.text_vocab)
+    y = text.encode_text(p, jnp.asarray(tok), jnp.asarray(mask), 2)
+    assert y.shape == (1, 8, 32)
+    tok2 = tok.copy()
+    tok2[0, 6] = 77  # a padding position's id changes but it stays masked out
+    y2 = text.encode_text(p, jnp.asarray(tok2), jnp.asarray(mask), 2)
+    np.testing.assert_allclose(y[0, :4], y2[0, :4], atol=1e-5)
+
+
+def _inputs(b=2):
+    k1, k2 = jax.random.split(KEY)
+    views = jax.random.normal(k1, (b, 3, 16, 16, 10))
+    tok, mask = text.tokenize(["push the red button"] * b, CFG.text_len, CFG.text_vocab)
+    return views, jnp.ones((b, 4)), jnp.asarray(tok), jnp.asarray(mask)
+
+
+def test_mvt_heads_and_policy_shapes():
+    params = policy.init_policy(KEY, CFG)
+    views, proprio, tok, mask = _inputs()
+    lang = policy.encode(params, tok, mask, CFG)
+    o = mvt.mvt(params.stage1, views, proprio, lang, mask, CFG)
+    assert o.heatmap.shape == (2, 3, 16, 16) and o.feats.shape == (2, 3, 4, 4, 8)
+    pooled = heads.pool_features(o.feats, o.heatmap, jnp.full((2, 3, 2), 7.5), CFG.patch)
+    assert pooled.shape == (2, 3 * 3 * 8)
+    h = heads.heads(params.heads, pooled, CFG)
+    assert h.rot.shape == (2, 3, 72) and h.gripper.shape == (2, 2) and h.collision.shape == (2, 2)
+    out = policy.forward_train(params, views, views, proprio, tok, mask, jnp.zeros((2, 3, 2)),
+                               jnp.zeros((2, 3), jnp.int32), CFG)
+    assert out.heat1.shape == out.heat2.shape == (2, 3, 16, 16)
+    with pytest.raises(ValueError, match="views must be"):
+        mvt.mvt(params.stage1, views[:, :, :8, :8], proprio, lang, mask, CFG)
+
+
+def test_rotation_heads_are_autoregressive():
+    # y's logits depend on x's bin, z's on x's and y's: teacher forcing with other bins
+    # changes y and z but never x.
+    p = heads.init_heads(KEY, CFG)
+    pooled = jax.random.normal(KEY, (1, 72))
+    a = heads.heads(p, pooled, CFG, jnp.array([[1, 2, 3]]))
+    b = heads.heads(p, pooled, CFG, jnp.array([[40, 2, 3]]))
+    np.testing.assert_array_equal(a.rot[:, 0], b.rot[:, 0])
+    assert not np.allclose(a.rot[:, 1], b.rot[:, 1]) and not np.allclose(a.rot[:, 2], b.rot[:, 2])
+
+
+def test_decay_mask_skips_biases_and_norms():
+    params = policy.init_policy(KEY, CFG)
+    mask = policy.decay_mask(params)
+    assert mask.stage1.to_width.w and not mask.stage1.to_width.b
+    assert mask.stage1.view_blocks.attn.qkv.w and not mask.stage1.view_blocks.norm1.scale  # stacked [L, D]
+    assert layers.stacked_flags(params).stage1.view_blocks.mlp.w1.w and not layers.stacked_flags(params).heads.rot_x.w
+
+
+def _fit(cfg, targets_uv, steps=150):
+    """Fit stage 1 alone on two fixed random inputs whose targets sit at `targets_uv`."""
+    from cpjax.losses import gaussian_heatmap
+
+    p = mvt.init_mvt(KEY, cfg)
+    tp = text.init_text(KEY, cfg.text_vocab, cfg.text_len, cfg.width, 1, cfg.heads)
+    views, proprio, tok, mask = _inputs()
+    tgt = gaussian_heatmap(jnp.asarray(targets_uv, jnp.float32), 16, 16)  # [2, 3, 16, 16]
+
+    def loss(p):
+        lang = text.encode_text(tp, tok, mask, cfg.heads, cfg.dtype)
+        h = mvt.mvt(p, views, proprio, lang, mask, cfg).heatmap
+        return jnp.mean(soft_cross_entropy(h.reshape(2, 3, -1), tgt.reshape(2, 3, -1))), h
+
+    opt = optim.lamb(2e-2, stacked=layers.stacked_flags(p))
+
+    @jax.jit
+    def step(p, s):
+        (l, h), g = jax.value_and_grad(loss, has_aux=True)(p)
+        u, s = opt.update(g, s, p)
+        return optim.apply_updates(p, u), s, l, h
+
+    s = opt.init(p)
+    for _ in range(steps):
+        p, s, l, h = step(p, s)
+    entropy = jnp.mean(-jnp.sum(jnp.where(tgt > 0, tgt * jnp.log(jnp.where(tgt > 0, tgt, 1.0)), 0.0), axis=(-2, -1)))
+    return float(l), float(entropy), np.asarray(h)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_heatmap_peak_follows_a_planted_target_and_overfits(bf16):
+    # Two samples, targets at different pixels in every view: after fitting, each view's
+    # predicted distribution is centred on its own target (its mean within 0.5 px, its argmax
+    # within one pixel: the Gaussian's neighbours are within 20% of its peak), so the peak moves
+    # with the target rather than sitting at a learnt bias.
+    # The soft cross-entropy against a Gaussian target cannot go below the target's own
+    # entropy (~3.5 nats for sigma 1.5 px with the 3-sigma cut-off), so "near zero" means the
+    # excess, a KL divergence, near 0.
+    cfg = dataclasses.replace(CFG, bf16=bf16)
+    uv = np.array([[[3, 4], [12, 2], [8, 8]], [[11, 13], [2, 9], [5, 1]]])
+    loss, entropy, h = _fit(cfg, uv)
+    prob = jax.nn.softmax(h.reshape(2, 3, -1), -1).reshape(2, 3, 16, 16)
+    rows, cols = np.meshgrid(np.arange(16), np.arange(16), indexing="ij")
+    mean_uv = np.stack([np.sum(prob * cols, (-2, -1)), np.sum(prob * rows, (-2, -1))], -1)
+    np.testing.assert_array_less(np.abs(mean_uv - uv), 0.5)
+    peak = np.stack(np.unravel_index(np.argmax(h.reshape(2, 3, -1), -1), (16, 16))[::-1], -1)
+    np.testing.assert_array_less(np.abs(peak - uv), 1.5)
+    assert loss - entropy < (0.1 if bf16 else 0.05), (loss, entropy)

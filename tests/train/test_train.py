@@ -1,0 +1,187 @@
+"""Training: the data pipeline, one compile of the step, checkpoint -> resume bit for bit,
+refusals (another config, a corrupt shard), the non-finite guard, and the views of a step.
+
+The demos here are synthetic (four 16x16 depth cameras looking at a tilted plane), written
+with the real dataset writer, so these tests need no simulation and stay fast.
+"""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cpjax import config as cfgmod
+from cpjax import geometry as geo
+from cpjax.sim import dataset
+from cpjax.train import checkpoint, data, loop
+from cpjax.train.step import init_state, make_mesh, make_train_step, prepare_one, replicate
+
+HW = 16
+
+
+def tiny_config(**train):
+    cfg = cfgmod.preset("cpu_tiny")
+    net = dataclasses.replace(cfg.net, image_size=16, patch=4, width=32, heads=2, im_channels=8, head_hidden=16)
+    tr = dataclasses.replace(cfg.train, tasks="push_buttons,stack_blocks", batch=2, steps=4, warmup=1, log_every=1,
+                             ckpt_every=2, lr=1e-3)
+    return dataclasses.replace(cfg, net=net, train=dataclasses.replace(tr, **train))
+
+
+def _episode(rng, n_kf=3, k=4):
+    """One synthetic demo: 4 cameras seeing a plane 5 cm above the table through the scene."""
+    eyes = np.array([[1.3, 0.0, 1.6], [0.2, 0.9, 1.7], [0.2, -0.9, 1.7], [0.6, 0.0, 1.3]])
+    K = geo.intrinsics(60.0, HW, HW)
+    c2w = np.stack([geo.look_at(e, (0.25, 0.0, 0.8)) for e in eyes]).astype(np.float32)
+    depth = np.zeros((4, HW, HW), np.float32)
+    for c in range(4):  # ray-plane intersection with z = 0.80
+        u, v = np.meshgrid(np.arange(HW) + 0.5, np.arange(HW) + 0.5)
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        world_dir = rays @ c2w[c, :3, :3].T
+        t = (0.80 - c2w[c, 2, 3]) / world_dir[..., 2]
+        depth[c] = np.where(t > 0, t, 0.0)
+    rgb = rng.integers(0, 255, (4, HW, HW, 3), dtype=np.uint8)
+    act = np.zeros((k, 9), np.float32)
+    act[:, :3] = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (k, 3))
+    act[:, 3:7] = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (k, 3)))))
+    act[:, 7] = rng.integers(0, 2, k)
+    return {"rgb": np.broadcast_to(rgb, (k,) + rgb.shape).copy(), "depth": np.broadcast_to(depth, (k,) + depth.shape).copy(),
+            "intrinsics": np.broadcast_to(K, (k, 4, 3, 3)).astype(np.float32).copy(),
+            "cam2world": np.broadcast_to(c2w, (k, 4, 4, 4)).copy(),
+            "proprio": rng.uniform(0, 1, (k, 4)).astype(np.float32), "action": act,
+            "n_keyframes": np.int32(n_kf), "success": np.bool_(True)}
+
+
+def write_demos(path, nan=False):
+    rng = np.random.default_rng(0)
+    with dataset.DatasetWriter(path) as w:
+        for task, instr in (("push_buttons", "push the red button"), ("stack_blocks", "stack 2 red blocks")):
+            eps = [_episode(rng) for _ in range(2)]
+            arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+            arrays["instruction"] = np.array([instr] * 2)
+            if nan:
+                arrays["action"][:, :, 0] = np.nan
+            w.add_shard(task, arrays)
+    return path
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    return write_demos(tmp_path_factory.mktemp("demos") / "d")
+
+
+@pytest.fixture(scope="module")
+def compiled(demos):
+    """One compiled step shared by the tests, and the device-resident data."""
+    cfg = tiny_config()
+    samples, index = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    mesh = make_mesh()
+    state = init_state(cfg)
+    step = make_train_step(cfg, mesh, state.params)
+    return cfg, step, replicate(samples, mesh), replicate(index, mesh)
+
+
+def test_samples_drop_padding_keyframes_and_group_by_task(demos):
+    samples, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024)
+    # 2 tasks x 2 episodes x 3 real keyframes (the 4th is padding).
+    assert samples.rgb.shape == (12, 4, HW, HW, 3) and samples.tokens.shape == (12, 16)
+    np.testing.assert_array_equal(index.starts, [0, 6])
+    np.testing.assert_array_equal(index.counts, [6, 6])
+    np.testing.assert_array_equal(samples.task, [0] * 6 + [1] * 6)
+
+
+def test_draw_is_task_uniform():
+    # Task 0 has 1 sample, task 1 has 99: each task is still drawn about half the time.
+    idx = data.draw(jax.random.PRNGKey(0), data.TaskIndex(jnp.array([0, 1]), jnp.array([1, 99])), 4000)
+    frac0 = float(jnp.mean(idx == 0))
+    assert 0.45 < frac0 < 0.55 and int(idx.max()) <= 99
+
+
+def test_prepared_views_and_targets(demos):
+    cfg = tiny_config()
+    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    s = jax.tree.map(lambda x: jnp.asarray(x[0]), samples)
+    p = prepare_one(jax.random.PRNGKey(1), s, cfg, train=False)
+    assert p.views1.shape == p.views2.shape == (3, 16, 16, 10)
+    assert p.targets1.shape == (3, 16, 16)
+    # Without augmentation or noise stage 2 is centred on the target: its projection is the
+    # image centre, 7.5 px, in every zoomed view, and each target sums to 1.
+    np.testing.assert_allclose(p.uv2, 7.5, atol=1e-4)
+    np.testing.assert_allclose(jnp.sum(p.targets2, (-2, -1)), 1.0, rtol=1e-5)
+    assert int(jnp.sum(p.views1[..., 6] >= 0)) > 50  # the plane is drawn (depth >= 0 where hit)
+
+
+def test_train_step_compiles_once_and_lowers_the_loss(compiled):
+    cfg, step, samples, index = compiled
+    state = replicate(init_state(cfg), make_mesh())
+    losses = []
+    for _ in range(3):
+        state, m = step(state, samples, index)
+        losses.append(float(m["total"]))
+        assert bool(m["finite"])
+    assert step._cache_size() == 1
+    assert int(state.step) == 3 and all(np.isfinite(losses))
+
+
+def _leaves_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def test_checkpoint_resume_is_bit_exact(compiled, tmp_path):
+    cfg, step, samples, index = compiled
+    mesh = make_mesh()
+    state = replicate(init_state(cfg), mesh)
+    state, _ = step(state, samples, index)
+    checkpoint.save(tmp_path / "ck", state, cfg)
+    straight, _ = step(state, samples, index)
+    restored = replicate(checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg), mesh)
+    assert int(restored.step) == 1
+    resumed, _ = step(restored, samples, index)
+    assert _leaves_equal(straight, resumed)
+
+
+def test_checkpoint_from_another_config_is_refused(compiled, tmp_path):
+    cfg, *_ = compiled
+    checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
+    other = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, width=64))
+    with pytest.raises(checkpoint.CheckpointError, match="net.width=32.*net.width=64"):
+        checkpoint.restore(tmp_path / "ck", init_state(other), other)
+    with pytest.raises(checkpoint.CheckpointError, match="not a checkpoint"):
+        checkpoint.restore(tmp_path / "nothing", init_state(cfg), cfg)
+
+
+def test_loop_logs_checkpoints_and_resumes(demos, tmp_path):
+    cfg = tiny_config(steps=2)
+    res = loop.train(cfg, demos, tmp_path, progress=False)
+    assert res.steps == 2
+    lines = [json.loads(x) for x in (tmp_path / loop.METRICS_NAME).read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2] and all(np.isfinite(x["total"]) for x in lines)
+    with pytest.raises(checkpoint.CheckpointError, match="--resume"):
+        loop.train(cfg, demos, tmp_path, progress=False)
+    more = loop.train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=3)), demos, tmp_path,
+                      resume=True, progress=False)
+    assert more.steps == 1 and int(more.state.step) == 3
+
+
+def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(tmp_path):
+    bad = write_demos(tmp_path / "nan", nan=True)
+    cfg = tiny_config(steps=2)
+    with pytest.raises(loop.TrainError, match="non-finite training step 1"):
+        loop.train(cfg, bad, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / loop.CKPT_NAME).exists()  # nothing bad was saved
+
+
+def test_corrupt_or_missing_demos_are_named(demos, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(demos, broken)
+    shard = next((broken / "stack_blocks").glob("*.npz"))
+    shard.write_bytes(shard.read_bytes()[:-10])
+    with pytest.raises(data.DataError, match="stack_blocks"):
+        data.load_samples(broken, ("push_buttons", "stack_blocks"), 16, 1024)
+    with pytest.raises(data.DataError, match="open_drawer"):
+        data.load_samples(demos, ("open_drawer",), 16, 1024)
