@@ -87,11 +87,13 @@ PRESETS = {
     "cpu_tiny": Config(
         "cpu_tiny",
         sim=SimConfig(batch=4),
-        net=NetConfig(image_size=48, patch=8, width=64, heads=4, depth_view=1, depth_joint=1, im_channels=16,
+        net=NetConfig(image_size=64, patch=8, width=64, heads=4, depth_view=1, depth_joint=1, im_channels=16,
                       text_depth=1, head_hidden=64),
-        train=TrainConfig(tasks="push_buttons", episodes=8, batch=8, steps=200, lr=4e-3, warmup=20, log_every=10,
-                          ckpt_every=100),
-        eval=EvalConfig(episodes=6, seeds=1, max_steps=8),
+        # No yaw augmentation at this size: with a handful of demos the tiny network cannot
+        # read a +-45 degree scene rotation back out, and every expert keypose has yaw 0.
+        train=TrainConfig(tasks="push_buttons", episodes=32, batch=8, steps=600, lr=4e-3, warmup=20, aug_yaw=0.0,
+                          log_every=10, ckpt_every=100),
+        eval=EvalConfig(episodes=10, seeds=1, max_steps=8),
     ),
     "gpu_small": Config(
         "gpu_small",

@@ -20,7 +20,10 @@ from cpjax.nets import layers
 
 VIEW_CHANNELS = 10  # xyz (3), rgb (3), depth (1), pixel location (3)
 PROPRIO = 4  # gripper open, two finger widths, keyframe index
-MAX_KEYFRAMES = 25.0  # proprio's keyframe index is scaled by this (episodes have at most 25)
+MAX_KEYFRAMES = 25  # episodes have at most 25 keyframe steps
+# The keyframe index gets a learnt embedding rather than a scaled scalar: it is the only cue
+# of progress through a multi-step instruction ("push A, then B"), and as a scalar k / 25 the
+# steps differed by 0.04 in one input feature (the tiny preset then could not tell them apart).
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +61,8 @@ class MVTParams(NamedTuple):
     inp_norm: layers.Norm
     patch: layers.Conv  # p x p, stride p, C -> C
     patch_norm: layers.Norm
-    proprio: layers.Linear  # 4 -> C
+    proprio: layers.Linear  # 3 -> C (gripper open, finger widths)
+    step_embed: jax.Array  # [MAX_KEYFRAMES, C], the keyframe index
     to_width: layers.Linear  # 2C -> D
     pos: jax.Array  # [V, N, D]
     lang: layers.Linear  # D_text -> D
@@ -85,7 +89,8 @@ def init_mvt(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> MVTParams:
         inp_norm=layers.init_norm(c),
         patch=layers.init_conv(ks[1], p, c, c),
         patch_norm=layers.init_norm(c),
-        proprio=layers.init_linear(ks[2], PROPRIO, c),
+        proprio=layers.init_linear(ks[2], PROPRIO - 1, c),
+        step_embed=jax.random.normal(jax.random.fold_in(ks[2], 1), (MAX_KEYFRAMES, c), jnp.float32),
         to_width=layers.init_linear(ks[3], 2 * c, d),
         pos=0.02 * jax.random.normal(ks[4], (n_views, cfg.tokens, d), jnp.float32),
         lang=layers.init_linear(ks[5], d, d),
@@ -120,8 +125,9 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         x = jax.nn.gelu(layers.group_norm(p.inp_norm, layers.conv(p.inp, x), groups=4))
         x = layers.conv(p.patch, x, stride=cfg.patch, padding="VALID")  # [B*V, g, g, C]
         x = jax.nn.gelu(layers.group_norm(p.patch_norm, x, groups=4)).reshape(b, v, g * g, -1)
-        pr = proprio.astype(jnp.float32).at[:, 3].divide(MAX_KEYFRAMES).astype(dt)
-        pr = jnp.broadcast_to(layers.linear(p.proprio, pr)[:, None, None], x.shape)
+        k = jnp.clip(jnp.round(proprio[:, 3]).astype(jnp.int32), 0, MAX_KEYFRAMES - 1)
+        pr = layers.linear(p.proprio, proprio[:, :3].astype(dt)) + p.step_embed[k]  # [B, C]
+        pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
     with jax.named_scope("within_view"):
         x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads).reshape(b, v * g * g, -1)

@@ -100,7 +100,7 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         missing = [f for f in SAMPLE_FIELDS + ("n_keyframes", "instruction", "success") if f not in d]
         if missing:
             raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
-        e, k = d["action"].shape[:2]
+        k = d["action"].shape[1]
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:
             keep &= d["success"][:, None]

@@ -1,0 +1,67 @@
+"""`python -m cpjax.train` end to end on the CPU (demos -> training -> evaluation), and the
+one-line errors of both command lines."""
+
+import json
+
+import pytest
+
+from cpjax.train.__main__ import EXIT_BAD_INPUT, main
+from cpjax.train.evaluate import main as eval_main
+
+# The default command, `python -m cpjax.train` (cpu_tiny: 32 push_buttons demos, 600 steps,
+# 10 evaluation episodes; about 3 minutes on 2 cores with a warm compilation cache).
+SMALL: list[str] = []
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("e2e")
+    import io
+    from contextlib import redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = main(["--out", str(base / "run"), "--data", str(base / "demos")] + SMALL)
+    return rc, buf.getvalue(), base
+
+
+def test_tiny_pipeline_learns_push_buttons(run):
+    rc, out, base = run
+    assert rc == 0
+    report = json.loads(out.strip().splitlines()[-1])
+    # An untrained policy succeeds in none of these 10 episodes: its first keypose is
+    # unreachable in every one (measured: 10 failed actions at step 1); one success in ten is
+    # a threshold only learning clears. This preset scored 3 / 10 and 4 / 10 in development
+    # runs (and 2 / 10 with twice the steps), so a pass is not luck and a fail is unlikely
+    # to be (0 / 10 at a true rate of 0.3 has probability 0.03).
+    assert report["success"]["push_buttons"] >= 1 / 10, report
+    assert (base / "run" / "results.md").exists() and (base / "run" / "checkpoint" / "meta.json").exists()
+    results = json.loads((base / "run" / "results.json").read_text())
+    assert results["push_buttons"]["episodes"] == 10
+
+
+def test_evaluate_cli_reads_the_checkpoint(run, capsys):
+    _, _, base = run
+    rc = eval_main(["--ckpt", str(base / "run"), "--episodes", "1", "--seeds", "1", "--out", str(base / "ev")])
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 1
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--config", "nope"], "unknown config preset 'nope'"),
+    (["--set", "train.stepz=3"], "unknown config field 'train.stepz'"),
+    (["--set", "train.steps=x"], "malformed value for 'train.steps'"),
+    (["--set", "train.tasks=open_sesame"], "unknown task 'open_sesame'"),
+    (["--set", "variant=B"], "unknown variant 'B'"),
+    (["--set", "net.image_size=50"], "not a multiple of net.patch"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
+    rc = main(argv + ["--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip()
+    assert rc == EXIT_BAD_INPUT and needle in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "d").exists() and not (tmp_path / "r").exists()
+
+
+def test_evaluate_bad_checkpoint_is_one_line(tmp_path, capsys):
+    assert eval_main(["--ckpt", str(tmp_path / "none")]) == EXIT_BAD_INPUT
+    assert "not a checkpoint" in capsys.readouterr().err
