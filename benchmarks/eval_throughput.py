@@ -6,10 +6,12 @@ MJX rollouts), on the tasks that exist.
     python benchmarks/eval_throughput.py --config cpu_tiny --episodes 2 --seeds 1   # CPU smoke
 
 Each task's episodes x seeds run as one jitted batch; the first call compiles, the second is
-timed. An untrained policy (no --ckpt) rarely succeeds, so its episodes run the full
-eval.max_steps: an upper bound on the time a trained policy's sweep takes. Reports episodes/s a
-task and overall, mean keyframe steps, and the projected time of RLBench's 1,350-episode
-protocol (18 tasks x 25 episodes x 3 seeds) at the measured rate. Impure; writes JSON.
+timed. Without --ckpt the policy is untrained (its first keypose is usually unreachable, which
+would end every episode at once), so the sweep runs with `full_length`: all eval.max_steps
+keyframe steps are simulated for every episode, the worst case a trained policy's sweep can
+take. With --ckpt episodes end as in a real evaluation. Reports episodes/s a task and overall,
+mean keyframe steps, and the projected time of RLBench's 1,350-episode protocol (18 tasks x 25
+episodes x 3 seeds) at the measured rate. Impure; writes JSON.
 """
 
 from __future__ import annotations
@@ -51,14 +53,16 @@ def main(argv=None):
         params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
     tasks = tuple(t for t in args.tasks.split(",") if t)
     res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
-           "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps, "tasks": {}}
+           "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
+           "full_length": not args.ckpt, "tasks": {}}
     total_n, total_s = 0, 0.0
     for name in tasks:
         t0 = time.perf_counter()
-        ev.evaluate(params, cfg, (name,), args.episodes, args.seeds)  # compiles
+        full = not args.ckpt
+        ev.evaluate(params, cfg, (name,), args.episodes, args.seeds, full_length=full)  # compiles
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        r, _ = ev.evaluate(params, cfg, (name,), args.episodes, args.seeds)
+        r, _ = ev.evaluate(params, cfg, (name,), args.episodes, args.seeds, full_length=full)
         dt = time.perf_counter() - t0
         n = args.episodes * args.seeds
         res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "compile_s": compile_s,

@@ -39,8 +39,11 @@ def rollout_config(cfg) -> rollout.RolloutConfig:
 
 
 @functools.lru_cache(maxsize=None)
-def eval_fn(world, task, cfg, video: bool = False):
-    """Jitted (params, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut."""
+def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False):
+    """Jitted (params, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut.
+
+    full_length: simulate all max_steps even when every episode has ended (ended episodes
+    still only hold their state): the sweep's worst-case time, for benchmarks."""
     rc = rollout_config(cfg)
     net, max_steps = cfg.net, cfg.eval.max_steps
     front = CAMERA_NAMES.index("front")
@@ -54,7 +57,7 @@ def eval_fn(world, task, cfg, video: bool = False):
 
         def cond(c):
             i, _, done, *_ = c
-            return (i < max_steps) & ~jnp.all(done)
+            return (i < max_steps) & (full_length | ~jnp.all(done))
 
         def body(c):
             i, st, done, succ, n, frames = c
@@ -82,7 +85,8 @@ def eval_fn(world, task, cfg, video: bool = False):
     return jax.jit(run)
 
 
-def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None):
+def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
+             full_length: bool = False):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
     first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
 
@@ -100,7 +104,7 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         instr = [task.instruction(int(v)) for v in np.asarray(variations)]
         tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
         t0 = time.time()
-        out = jax.device_get(eval_fn(world, task, cfg, video > 0)(params, keys, variations, jnp.asarray(tok),
+        out = jax.device_get(eval_fn(world, task, cfg, video > 0, full_length)(params, keys, variations, jnp.asarray(tok),
                                                                  jnp.asarray(mask)))
         dt = time.time() - t0
         succ = np.asarray(out.success).reshape(seeds, episodes)
