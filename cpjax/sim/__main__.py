@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cpjax.progress import Progress
+
 EXIT_BAD_INPUT = 2
 
 
@@ -93,24 +95,6 @@ def cmd_tasks(_args) -> int:
     return 0
 
 
-class _Progress:
-    """A one-line progress bar on stderr (impure: writes to the terminal)."""
-
-    def __init__(self, total: int, label: str):
-        self.total, self.label, self.t0, self.done = total, label, time.time(), 0
-
-    def update(self, n: int, note: str = ""):
-        self.done += n
-        frac = self.done / max(self.total, 1)
-        el = time.time() - self.t0
-        eta = el / frac - el if frac > 0 else 0.0
-        bar = "#" * int(30 * frac)
-        sys.stderr.write(f"\r{self.label} [{bar:30s}] {self.done}/{self.total} {el:6.1f}s eta {eta:6.1f}s {note}")
-        sys.stderr.flush()
-        if self.done >= self.total:
-            sys.stderr.write("\n")
-
-
 def cmd_generate(args) -> int:
     from cpjax import config as cfgmod
 
@@ -131,7 +115,7 @@ def cmd_generate(args) -> int:
     meta = {"config": args.config, "overrides": args.set, "seed": args.seed, "episodes": args.episodes,
             "tasks": [t.name for t in tasks]}
     total = args.episodes * len(tasks)
-    bar = _Progress(total, "generate")
+    bar = Progress(total, "generate")
     report, t0 = {}, time.time()
     try:
         writer = dataset.DatasetWriter(out, overwrite=args.overwrite, meta=meta)

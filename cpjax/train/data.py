@@ -104,6 +104,9 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:
             keep &= d["success"][:, None]
+        for f in ("action", "proprio", "depth", "intrinsics", "cam2world"):
+            if not np.all(np.isfinite(d[f][keep] if f in ("action", "proprio") else d[f])):
+                raise DataError(f"{root}: the demos of {name!r} hold non-finite values in {f!r}")
         ep, kf = np.nonzero(keep)
         if len(ep) == 0:
             raise DataError(f"{root}: no successful demo of {name!r} to learn from")

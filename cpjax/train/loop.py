@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -13,6 +12,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from cpjax.progress import Progress
 from cpjax.train import checkpoint, data
 from cpjax.train.step import TrainState, init_state, make_mesh, make_train_step, replicate
 
@@ -30,27 +30,6 @@ class TrainResult(NamedTuple):
     seconds: float  # wall time of the loop (compilation included)
     samples_per_second: float  # after the first (compiling) step
     last: dict
-
-
-class Progress:
-    """A one-line progress bar with loss and ETA on stderr (impure)."""
-
-    def __init__(self, total: int, start: int = 0, enabled: bool = True):
-        self.total, self.start, self.t0, self.enabled = total, start, time.time(), enabled
-
-    def show(self, step: int, note: str):
-        if not self.enabled:
-            return
-        el = time.time() - self.t0
-        frac = (step - self.start) / max(self.total - self.start, 1)
-        eta = el / frac - el if frac > 0 else 0.0
-        bar = "#" * int(30 * step / max(self.total, 1))
-        sys.stderr.write(f"\rtrain [{bar:30s}] {step}/{self.total} {note} {el:6.1f}s eta {eta:6.1f}s ")
-        sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
 
 
 def _scalars(m: dict) -> dict:
@@ -80,7 +59,7 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
 
     start = int(state.step)
     total = cfg.train.steps
-    bar = Progress(total, start, progress)
+    bar = Progress(total, "train", start, progress)
     t0 = time.time()
     t_first, last = None, {}
     with open(out / METRICS_NAME, "a") as log:
@@ -103,7 +82,6 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
                 bar.show(done, f"loss {last['total']:.3f}")
             if done % cfg.train.ckpt_every == 0 or done == total:
                 checkpoint.save(ckpt, state, cfg)
-    bar.close()
     jax.block_until_ready(state)
     dt = time.time() - t0
     n_after = total - start - 1

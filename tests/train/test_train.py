@@ -166,12 +166,22 @@ def test_loop_logs_checkpoints_and_resumes(demos, tmp_path):
     assert more.steps == 1 and int(more.state.step) == 3
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(tmp_path):
+def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(demos, tmp_path):
+    # A learning rate of 1e30 (constant after one warm-up step) blows the weights up in step
+    # 2 (LAMB moves each leaf by lr * ||w||), so step 3's loss cannot be finite.
+    cfg = tiny_config(steps=4, lr=1e30, ckpt_every=1)
+    with pytest.raises(loop.TrainError, match="non-finite training step"):
+        loop.train(cfg, demos, tmp_path / "run", progress=False)
+    meta = checkpoint.read_meta(tmp_path / "run" / loop.CKPT_NAME)
+    good = checkpoint.restore(tmp_path / "run" / loop.CKPT_NAME, init_state(cfg), cfg)
+    assert meta["step"] == int(good.step) >= 1
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(good.params))
+
+
+def test_non_finite_demos_are_refused(tmp_path):
     bad = write_demos(tmp_path / "nan", nan=True)
-    cfg = tiny_config(steps=2)
-    with pytest.raises(loop.TrainError, match="non-finite training step 1"):
-        loop.train(cfg, bad, tmp_path / "run", progress=False)
-    assert not (tmp_path / "run" / loop.CKPT_NAME).exists()  # nothing bad was saved
+    with pytest.raises(data.DataError, match="non-finite values in 'action'"):
+        data.load_samples(bad, ("push_buttons", "stack_blocks"), 16, 1024)
 
 
 def test_corrupt_or_missing_demos_are_named(demos, tmp_path):
