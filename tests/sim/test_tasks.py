@@ -24,17 +24,17 @@ def task_env(request):
 
 
 def test_registry_names_and_aliases():
-    assert set(TASKS) == {"push_buttons", "slide_block_to_color_target", "stack_blocks"}
+    assert set(TASKS) == {"push_buttons", "slide_block_to_color_target", "stack_blocks", "open_drawer", "turn_tap"}
     for alias, name in ALIASES.items():
         assert get_task(alias) is TASKS[name]
-    with pytest.raises(ValueError, match="unknown task 'open_fridge'; known tasks: push_buttons"):
+    with pytest.raises(ValueError, match="unknown task 'open_fridge'; known tasks: open_drawer, push_buttons"):
         get_task("open_fridge")
 
 
 def test_variation_counts_match_rlbench():
-    # RLBench's counts for these three tasks (the paper's Table 6).
+    # RLBench's counts for these tasks (the paper's Table 6).
     assert {n: t.n_variations for n, t in TASKS.items()} == {
-        "push_buttons": 50, "slide_block_to_color_target": 4, "stack_blocks": 60}
+        "push_buttons": 50, "slide_block_to_color_target": 4, "stack_blocks": 60, "open_drawer": 3, "turn_tap": 2}
 
 
 def test_sample_is_deterministic_per_seed(task_env):

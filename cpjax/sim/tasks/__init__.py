@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 from cpjax.sim.tasks.base import Task
+from cpjax.sim.tasks.open_drawer import OpenDrawer
 from cpjax.sim.tasks.push_buttons import PushButtons
 from cpjax.sim.tasks.slide_block import SlideBlockToColorTarget
 from cpjax.sim.tasks.stack_blocks import StackBlocks
+from cpjax.sim.tasks.turn_tap import TurnTap
 
-TASKS: dict[str, Task] = {t.name: t for t in (PushButtons(), SlideBlockToColorTarget(), StackBlocks())}
+# Registration order builds the instruction vocabulary: new tasks are appended, never inserted.
+TASKS: dict[str, Task] = {t.name: t for t in (PushButtons(), SlideBlockToColorTarget(), StackBlocks(), OpenDrawer(),
+                                              TurnTap())}
 ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_target",
-           "stack blocks": "stack_blocks"}
+           "stack blocks": "stack_blocks", "open drawer": "open_drawer", "turn tap": "turn_tap"}
 
 
 def get_task(name: str) -> Task:
