@@ -40,7 +40,8 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     """Train `cfg` on the demos in `data_dir`; checkpoints and metrics.jsonl go to `out_dir`.
 
     resume: continue from out_dir/checkpoint (which must come from the same config, but for
-    the step count and logging); the continued run equals an uninterrupted one bit for bit.
+    the step count and logging); with the same train.steps the continued run equals an
+    uninterrupted one bit for bit (a larger train.steps stretches the cosine schedule).
     Raises data.DataError, checkpoint.CheckpointError, TrainError.
     """
     out = Path(out_dir)

@@ -36,12 +36,17 @@ class TrainState(NamedTuple):
     key: jax.Array  # uint32 [2]
 
 
+def schedule(cfg):
+    """The learning rate as a function of the step: warm-up, then cosine decay."""
+    t = cfg.train
+    return optim.warmup_cosine(t.peak_lr, t.warmup, t.steps)
+
+
 def make_optimizer(cfg, params) -> optim.Optimizer:
     """LAMB (8-bit or 32-bit) with warm-up + cosine decay, optionally after clipping."""
     t = cfg.train
-    sched = optim.warmup_cosine(t.peak_lr, t.warmup, t.steps)
     make = optim.lamb_8bit if t.lamb_8bit else optim.lamb
-    lamb = make(sched, weight_decay=t.weight_decay, mask=policy.decay_mask(params),
+    lamb = make(schedule(cfg), weight_decay=t.weight_decay, mask=policy.decay_mask(params),
                 stacked=layers.stacked_flags(params))
     return optim.chain(optim.clip_by_global_norm(t.clip_norm), lamb) if t.clip_norm > 0 else lamb
 
@@ -117,6 +122,7 @@ def make_train_step(cfg, mesh, params):
     if bsz % mesh.size:
         raise ValueError(f"train.batch={bsz} must be a multiple of the {mesh.size} local devices")
     opt = make_optimizer(cfg, params)
+    lr = schedule(cfg)
 
     def step(state: TrainState, samples: data.Samples, index: data.TaskIndex):
         key, k_draw, k_prep = jax.random.split(state.key, 3)
@@ -126,18 +132,14 @@ def make_train_step(cfg, mesh, params):
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, prep, cfg)
         updates, opt_state = opt.update(grads, state.opt_state, state.params)
         params = optim.apply_updates(state.params, updates)
-        finite = jnp.isfinite(loss) & jnp.isfinite(optim.global_norm(grads))
+        grad_norm = optim.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
         new = keep(TrainState(params, opt_state, state.step + 1, key), state)
-        metrics = dict(metrics, grad_norm=optim.global_norm(grads), finite=finite, lr=_lr(cfg, state.step))
+        metrics = dict(metrics, grad_norm=grad_norm, finite=finite, lr=lr(state.step))
         return new, metrics
 
     return jax.jit(step, donate_argnums=(0,))
-
-
-def _lr(cfg, step):
-    t = cfg.train
-    return optim.warmup_cosine(t.peak_lr, t.warmup, t.steps)(step)
 
 
 def make_mesh():
@@ -150,4 +152,4 @@ def replicate(tree, mesh):
 
 
 __all__ = ["Prepared", "TrainState", "batch_sharding", "init_state", "loss_fn", "make_mesh", "make_optimizer",
-           "make_train_step", "prepare_one", "replicate"]
+           "make_train_step", "prepare_one", "replicate", "schedule"]
