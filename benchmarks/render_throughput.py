@@ -24,7 +24,6 @@ import json
 import os
 import platform
 import sys
-import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
@@ -33,6 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import geometry as geo  # noqa: E402
 from cpjax import render as rd  # noqa: E402
 from cpjax.render.heatmap import TOP_K  # noqa: E402
@@ -75,19 +75,6 @@ def _heatmaps(key, cams, dcam, size):
     hm = rd.heatmap_targets(cams, p) + 1e-4 * jax.random.uniform(k2, (3, size, size))
     hd = rd.heatmap_targets(dcam, p)[0] + 1e-4 * jax.random.uniform(k3, (size, size))
     return hm, hd
-
-
-def _timed(fn, args, reps: int):
-    """(first-call seconds, median seconds of `reps` further calls)."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return first, float(np.median(times))
 
 
 def _memory(fn, args):
@@ -193,7 +180,7 @@ def main(argv=None):
             fn, keys = fns[name]
             a = tuple(data[k] for k in keys)
             try:
-                first, t = _timed(fn, a, args.reps)
+                first, t = timed(fn, *a, reps=args.reps)
                 row[name] = {"samples_per_s": b / t, "seconds": t, "compile_s": round(first - t, 2), **_memory(fn, a)}
             except Exception as e:  # noqa: BLE001  (report, keep measuring)
                 row[name] = {"error": str(e).splitlines()[0][:300]}

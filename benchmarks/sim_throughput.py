@@ -31,22 +31,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import config as cfgmod  # noqa: E402
 from cpjax.sim import camera, control, generate, rollout  # noqa: E402
 from cpjax.sim.tasks import get_task  # noqa: E402
-
-
-def _timed(fn, *args, reps: int = 3):
-    """(first-call seconds, median seconds of `reps` further calls); blocks on results."""
-    t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return first, float(np.median(times))
 
 
 def _batch(tree, b):
@@ -70,7 +58,7 @@ def physics(world, task, batches, n_steps, results, save):
     for b in batches:
         d, bp = _batch(st.d, b), _batch(st.ep.body_pos, b)
         try:
-            first, t = _timed(fn, d, bp)
+            first, t = timed(fn, d, bp)
             out.append({"batch": b, "steps": n_steps, "compile_s": round(first - t, 2), "seconds": t,
                         "steps_per_s": b * n_steps / t})
         except Exception as e:  # noqa: BLE001  (report, keep measuring)
@@ -85,7 +73,7 @@ def cameras(world, task, batches, results, save):
     out = results.setdefault("camera", [])
     for b in batches:
         try:
-            first, t = _timed(fn, _batch(st.d, b), _batch(st.ep.geom_rgba, b))
+            first, t = timed(fn, _batch(st.d, b), _batch(st.ep.geom_rgba, b))
             out.append({"batch": b, "frames": 4 * b, "compile_s": round(first - t, 2), "seconds": t,
                         "frames_per_s": 4 * b / t})
         except Exception as e:  # noqa: BLE001
@@ -102,7 +90,7 @@ def demos(tasks, batch, results, save):
         fn = rollout.demo_fn(world, task, generate.rollout_config(sim))
         keys, variations = generate.episode_keys(0, task, 0, batch)
         try:
-            first, t = _timed(fn, keys, variations, reps=2)
+            first, t = timed(fn, keys, variations, reps=2)
             demo = fn(keys, variations)
             k, tsteps = task.max_keyframes, sim.control.total_steps
             out.append({"task": task.name, "batch": batch, "compile_s": round(first - t, 2), "seconds": t,

@@ -31,6 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import config as cfgmod  # noqa: E402
 from cpjax import geometry as geo  # noqa: E402
 from cpjax import optim  # noqa: E402
@@ -96,17 +97,6 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
         task=np.zeros(n, np.int32))
 
 
-def _median_time(fn, args, iters: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(iters):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch=batch, warmup=1))
     mesh = steplib.make_mesh()
@@ -144,9 +134,9 @@ def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
     except Exception:  # noqa: BLE001  cost analysis is optional across JAX versions
         pass
     parts = {
-        "prepare_views_s": _median_time(prep_fn, (keys, batch_s), iters),
-        "forward_backward_s": _median_time(grad_fn, (state.params, batch_s, prep), iters),
-        "optimizer_s": _median_time(opt_fn, (grads, state.opt_state, state.params), iters),
+        "prepare_views_s": timed(prep_fn, keys, batch_s, reps=iters)[1],
+        "forward_backward_s": timed(grad_fn, state.params, batch_s, prep, reps=iters)[1],
+        "optimizer_s": timed(opt_fn, grads, state.opt_state, state.params, reps=iters)[1],
     }
     return {"batch": batch, "step_s": t_step, "samples_per_second": batch / t_step, "compile_s": compile_s,
             "xla_forward_flops_per_sample": xla_flops, **parts, "final_loss": float(m["total"])}
@@ -160,7 +150,7 @@ def bench_infer(cfg, batch: int, iters: int, samples) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(params, s))
     compile_s = time.perf_counter() - t0
-    t = _median_time(fn, (params, s), iters)
+    t = timed(fn, params, s, reps=iters)[1]
     return {"batch": batch, "latency_s": t, "latency_ms": 1e3 * t, "samples_per_second": batch / t,
             "compile_s": compile_s}
 

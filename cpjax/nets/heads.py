@@ -17,7 +17,6 @@ import jax.numpy as jnp
 
 from cpjax.nets import layers
 from cpjax.nets.mvt import NetConfig
-from cpjax.render import heatmap as hmlib
 
 
 class HeadParams(NamedTuple):
@@ -44,6 +43,24 @@ def init_heads(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> HeadParams:
     )
 
 
+def bilinear(fmap: jax.Array, uv: jax.Array) -> jax.Array:
+    """Sample fmap [h, w, C] at uv (2,) (column, row; pixel centres at integers), clamped at
+    the border. Returns [C].
+
+    Not `render.heatmap.bilinear`: that one fades to 0 beyond the border (right for heatmap
+    scores, where off-image means no evidence), while a feature read just off the view should
+    be the border's. All C channels share one set of weights and indices."""
+    h, w, _ = fmap.shape
+    u = jnp.clip(uv[0], 0.0, w - 1.0)
+    v = jnp.clip(uv[1], 0.0, h - 1.0)
+    u0, v0 = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
+    u1, v1 = jnp.minimum(u0 + 1, w - 1), jnp.minimum(v0 + 1, h - 1)
+    fu, fv = (u - u0)[None], (v - v0)[None]
+    top = fmap[v0, u0] * (1 - fu) + fmap[v0, u1] * fu
+    bot = fmap[v1, u0] * (1 - fu) + fmap[v1, u1] * fu
+    return top * (1 - fv) + bot * fv
+
+
 def pool_features(feats: jax.Array, heatmap: jax.Array, uv: jax.Array, patch: int) -> jax.Array:
     """feats [B, V, g, g, C], heatmap logits [B, V, S, S], uv [B, V, 2] full-resolution pixels
     -> [B, 3 V C]: per view max, heatmap-weighted sum and local features."""
@@ -53,9 +70,7 @@ def pool_features(feats: jax.Array, heatmap: jax.Array, uv: jax.Array, patch: in
     glob = jnp.max(feats, axis=(2, 3))  # [B, V, C]
     weighted = jnp.einsum("bvij,bvijc->bvc", prob, feats)
     coarse_uv = (uv + 0.5) / patch - 0.5  # full-resolution pixel -> coarse pixel
-    # Each channel sampled like a heatmap (bilinear, zero beyond the border), [B, V, C].
-    sample = jax.vmap(hmlib.bilinear, in_axes=(2, None), out_axes=-1)  # [g, g, C], (2,) -> [C]
-    local = jax.vmap(jax.vmap(sample))(feats, coarse_uv.astype(feats.dtype))
+    local = jax.vmap(jax.vmap(bilinear))(feats, coarse_uv.astype(feats.dtype))  # [B, V, C]
     return jnp.concatenate([glob, weighted, local], axis=-1).reshape(b, -1)
 
 
