@@ -48,6 +48,9 @@ TEX_NONE, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
 
 OBJECT_CONTACT = 'contype="1" conaffinity="7"'
 NO_CONTACT = 'contype="0" conaffinity="0"'
+# Handles and levers: touched by the hand and fingers only (their contype 1 meets the hand's
+# conaffinity 1; conaffinity 0 spares pairs with the table and with each other).
+HAND_ONLY_CONTACT = 'contype="1" conaffinity="0"'
 
 
 @dataclasses.dataclass(frozen=True)

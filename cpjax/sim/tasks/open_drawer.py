@@ -87,10 +87,8 @@ class OpenDrawer(base.Task):
                 f'size="{FRONT_T / 2} {CAB_HY - 0.01} {DRAWER_HZ}" rgba="0.8 0.7 0.55 1" mass="0.3" {scene.NO_CONTACT}/>'
                 f'<geom name="drawer{i}_tray" type="box" pos="{tray_x} 0 0" '
                 f'size="{TRAVEL / 2} {CAB_HY - 0.02} {DRAWER_HZ - 0.01}" rgba="0.7 0.6 0.45 1" mass="0.2" {scene.NO_CONTACT}/>'
-                # Handles touch the hand and fingers only (contype 1 against their
-                # conaffinity 1; conaffinity 0 spares handle-handle and handle-table pairs).
                 f'<geom name="drawer{i}_handle" type="capsule" size="{HANDLE_R} {HANDLE_HALF}" '
-                f'rgba="0.75 0.75 0.78 1" mass="0.05" contype="1" conaffinity="0"/></body>')
+                f'rgba="0.75 0.75 0.78 1" mass="0.05" {scene.HAND_ONLY_CONTACT}/></body>')
         out.append("</body>")
         return "\n".join(out)
 

@@ -88,9 +88,8 @@ class TurnTap(base.Task):
             out.append(
                 f'<body name="tap_{side}" pos="0 {y} {LEVER_Z}">'
                 f'<joint name="tap_{side}_hinge" type="hinge" axis="0 0 1" damping="{HINGE_DAMPING}" armature="0.002"/>'
-                # Touches the hand and fingers only (contype 1 against their conaffinity 1).
                 f'<geom name="tap_{side}_lever" type="capsule" fromto="{-LEVER_HALF} 0 0 {LEVER_HALF} 0 0" '
-                f'size="{LEVER_R}" rgba="{metal}" mass="0.05" contype="1" conaffinity="0"/>'
+                f'size="{LEVER_R}" rgba="{metal}" mass="0.05" {scene.HAND_ONLY_CONTACT}/>'
                 # A coloured knob on one end shows which way the lever points.
                 f'<geom name="tap_{side}_knob" type="sphere" pos="{LEVER_HALF} 0 0" size="0.014" '
                 f'rgba="{tip}" mass="0.01" {scene.NO_CONTACT}/></body>')
