@@ -30,6 +30,18 @@ class BadInput(Exception):
     """A user error: one line, exit code 2."""
 
 
+def _guarded(cmd, args) -> int:
+    """Run a command with the compilation cache on; bad input becomes one line and exit 2."""
+    from cpjax._cache import enable_compile_cache
+
+    enable_compile_cache()
+    try:
+        return cmd(args)
+    except BadInput as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
 def _config(name: str, overrides: list[str]):
     from cpjax import config as cfgmod
 
@@ -151,15 +163,7 @@ def run_evaluate_cli(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=None)
     p.add_argument("--video", type=int, default=0, help="write this many rollouts a task as mp4")
     p.add_argument("--out", default=None, help="where results go (default: the run directory)")
-    args = p.parse_args(argv)
-    from cpjax._cache import enable_compile_cache
-
-    enable_compile_cache()
-    try:
-        return _evaluate(args)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return _guarded(_evaluate, p.parse_args(argv))
 
 
 def _evaluate(args) -> int:
@@ -205,15 +209,7 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--no-eval", action="store_true", help="skip the evaluation sweep")
     p.add_argument("--video", type=int, default=0, help="write this many evaluation rollouts a task as mp4")
-    args = p.parse_args(argv)
-    from cpjax._cache import enable_compile_cache
-
-    enable_compile_cache()
-    try:
-        return cmd_train(args)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return _guarded(cmd_train, p.parse_args(argv))
 
 
 if __name__ == "__main__":
