@@ -23,18 +23,36 @@ def task_env(request):
     return task, world, reset
 
 
-def test_registry_names_and_aliases():
-    assert set(TASKS) == {"push_buttons", "slide_block_to_color_target", "stack_blocks", "open_drawer", "turn_tap"}
-    for alias, name in ALIASES.items():
-        assert get_task(alias) is TASKS[name]
-    with pytest.raises(ValueError, match="unknown task 'open_fridge'; known tasks: open_drawer, push_buttons"):
+# RLBench's 18-task suite: name -> (paper short name, variations), in registration order (the
+# paper's Table 6; the order is append-only because the instruction vocabulary follows it).
+RLBENCH_18 = {
+    "push_buttons": ("push buttons", 50), "slide_block_to_color_target": ("slide block", 4),
+    "stack_blocks": ("stack blocks", 60), "open_drawer": ("open drawer", 3), "turn_tap": ("turn tap", 2),
+    "close_jar": ("close jar", 20), "reach_and_drag": ("drag stick", 20), "insert_onto_square_peg": ("insert peg", 20),
+    "meat_off_grill": ("meat off grill", 2), "place_cups": ("place cups", 3),
+    "place_wine_at_rack_location": ("place wine", 3), "put_groceries_in_cupboard": ("put in cupboard", 9),
+    "put_item_in_drawer": ("put in drawer", 3), "put_money_in_safe": ("put in safe", 3),
+    "light_bulb_in": ("screw bulb", 20), "place_shape_in_shape_sorter": ("sort shape", 5),
+    "stack_cups": ("stack cups", 20), "sweep_to_dustpan_of_size": ("sweep to dustpan", 2),
+}
+
+
+def test_registry_names_order_and_aliases():
+    names = tuple(TASKS)
+    assert names == tuple(n for n in RLBENCH_18 if n in TASKS)  # RLBench names, in the fixed order
+    assert names[:5] == tuple(RLBENCH_18)[:5]
+    for name in names:
+        short, _ = RLBENCH_18[name]
+        assert ALIASES[short] == name and get_task(short) is TASKS[name]
+        assert get_task(short.upper().replace(" ", "-")) is TASKS[name]
+    assert set(ALIASES.values()) <= set(TASKS)
+    known = ", ".join(sorted(TASKS))
+    with pytest.raises(ValueError, match=re.escape(f"unknown task 'open_fridge'; known tasks: {known}")):
         get_task("open_fridge")
 
 
 def test_variation_counts_match_rlbench():
-    # RLBench's counts for these tasks (the paper's Table 6).
-    assert {n: t.n_variations for n, t in TASKS.items()} == {
-        "push_buttons": 50, "slide_block_to_color_target": 4, "stack_blocks": 60, "open_drawer": 3, "turn_tap": 2}
+    assert {n: t.n_variations for n, t in TASKS.items()} == {n: RLBENCH_18[n][1] for n in TASKS}
 
 
 def test_sample_is_deterministic_per_seed(task_env):

@@ -14,7 +14,7 @@ NAMES = ("open_drawer", "turn_tap")
 
 def test_registered_after_the_core_tasks_with_aliases():
     # Appended: the instruction vocabulary follows registration order.
-    assert tuple(TASKS)[-2:] == NAMES
+    assert tuple(TASKS)[3:5] == NAMES
     assert ALIASES["open drawer"] == "open_drawer" and ALIASES["turn tap"] == "turn_tap"
     assert get_task("open drawer") is TASKS["open_drawer"] and get_task("Turn-Tap") is TASKS["turn_tap"]
     # RLBench's variation counts (the paper's Table 6): 3 drawers, 2 taps.
