@@ -276,25 +276,22 @@ def set_grasp(d: mjx.Data, rb: Robot, index: jax.Array) -> mjx.Data:
     return d.replace(eq_active=d.eq_active.at[rb.weld_ids].set(onehot), userdata=ud)
 
 
-def _run_phase(m, d, rb, ctrl_fn, n_steps, cfg, observe):
-    """Step `n_steps` substeps with ctrl_fn(k) as the control; record `observe` if asked."""
+def _run_steps(d, body, n_steps, cfg, observe):
+    """From d, run `body(d, k) -> d` for substeps k = 0..n_steps-1; record `observe` if asked."""
     rec = cfg.record_every if observe is not None else 0
-
-    def body(d, k):
-        d = d.replace(ctrl=ctrl_fn(k))
-        return physics_step(m, d, rb), None
+    step = lambda d, k: (body(d, k), None)  # noqa: E731
 
     if rec <= 0:
-        d, _ = jax.lax.scan(body, d, jnp.arange(n_steps))
+        d, _ = jax.lax.scan(step, d, jnp.arange(n_steps))
         return d, None
-    assert n_steps % rec == 0, f"phase length {n_steps} must be a multiple of record_every={rec}"
+    for n in (cfg.arm_steps, cfg.gripper_steps):
+        assert n % rec == 0, f"phase length {n} must be a multiple of record_every={rec}"
 
     def chunk(d, ks):
-        d, _ = jax.lax.scan(body, d, ks)
+        d, _ = jax.lax.scan(step, d, ks)
         return d, observe(d)
 
-    d, obs = jax.lax.scan(chunk, d, jnp.arange(n_steps).reshape(-1, rec))
-    return d, obs
+    return jax.lax.scan(chunk, d, jnp.arange(n_steps).reshape(-1, rec))
 
 
 def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = None,
@@ -343,30 +340,32 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
     def arm_ctrl(q):
         return d.ctrl.at[:n_arm].set(q).at[n_arm:n_arm + 2].set(fingers_now)
 
-    # Phases 1-3: segment a, segment b, settle; one scan with a piecewise path so the
-    # compiled graph holds a single physics loop.
-    t_move, t_app = cfg.move_steps, cfg.approach_steps
+    # Phases 1-3 (segment a, segment b, settle) follow a piecewise path; phase 4 is the
+    # gripper. Before it, release before opening, or attach before closing when an object is
+    # between the fingers and nothing is attached yet. All phases run in one scan, so the
+    # compiled program holds a single physics loop (each copy of mjx.step costs compile time).
+    t_move, t_app, t_arm = cfg.move_steps, cfg.approach_steps, cfg.arm_steps
+    finger_target = jnp.where(grip_open, robot.FINGER_MAX, 0.0)
+    ctrl_grip = d.ctrl.at[:n_arm].set(q_goal).at[n_arm:n_arm + 2].set(finger_target)
 
     def path(k):
         qa = _along(vias_a, _smooth((k + 1) / t_move))
         qb = _along(vias_b, _smooth((k + 1 - t_move) / t_app))
         return arm_ctrl(jnp.where(k < t_move, qa, qb))
 
-    d, obs_arm = _run_phase(m, d, rb, path, cfg.arm_steps, cfg, observe)
+    def regrasp(d):
+        holding = attached(d, rb)
+        new_grasp = jnp.where(grip_open, -1, jnp.where(holding >= 0, holding, grasp_candidate(d, rb)))
+        return jax.lax.cond(new_grasp != holding, lambda d: set_grasp(d, rb, new_grasp), lambda d: d, d)
 
-    # Phase 4: the gripper. Release before opening; attach before closing, when an object
-    # is between the fingers and nothing is attached yet.
-    holding = attached(d, rb)
-    cand = grasp_candidate(d, rb)
-    new_grasp = jnp.where(grip_open, -1, jnp.where(holding >= 0, holding, cand))
-    d = jax.lax.cond(new_grasp != holding, lambda d: set_grasp(d, rb, new_grasp), lambda d: d, d)
-    finger_target = jnp.where(grip_open, robot.FINGER_MAX, 0.0)
-    ctrl_grip = d.ctrl.at[:n_arm].set(q_goal).at[n_arm:n_arm + 2].set(finger_target)
-    d, obs_grip = _run_phase(m, d, rb, lambda k: ctrl_grip, cfg.gripper_steps, cfg, observe)
+    def body(d, k):
+        d = jax.lax.cond(k == t_arm, regrasp, lambda d: d, d)
+        d = d.replace(ctrl=jnp.where(k < t_arm, path(k), ctrl_grip))
+        return physics_step(m, d, rb)
 
-    frames = None
-    if observe is not None and cfg.record_every > 0:
-        frames = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), obs_arm, obs_grip)
+    d, frames = _run_steps(d, body, cfg.total_steps, cfg, observe)
+    if observe is None or cfg.record_every <= 0:
+        frames = None
     info = ExecInfo(ok=ok, reason=reason.astype(jnp.int32), pos_err=pe, rot_err=re,
                     grasped=attached(d, rb), frames=frames)
     return d, info
