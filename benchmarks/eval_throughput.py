@@ -5,8 +5,9 @@ MJX rollouts), on the tasks that exist.
     python benchmarks/eval_throughput.py --ckpt runs/gpu_small            # a trained policy
     python benchmarks/eval_throughput.py --config cpu_tiny --episodes 2 --seeds 1   # CPU smoke
 
-Each task's episodes x seeds run as one jitted batch; the first call compiles, the second is
-timed. Without --ckpt the policy is untrained (its first keypose is usually unreachable, which
+Each task's episodes x seeds run as one jitted batch; all tasks' programs compile side by side
+first (reported as `compile_s`, the wall time of the whole call less the runs), then each task's
+run is timed on its own. Without --ckpt the policy is untrained (its first keypose is usually unreachable, which
 would end every episode at once), so the sweep runs with `full_length`: all eval.max_steps
 keyframe steps are simulated for every episode, the worst case a trained policy's sweep can
 take. With --ckpt episodes end as in a real evaluation. Reports episodes/s a task and overall,
@@ -55,25 +56,25 @@ def main(argv=None):
     res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
            "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
            "full_length": not args.ckpt, "tasks": {}}
-    total_n, total_s = 0, 0.0
+    full = not args.ckpt
+    t0 = time.perf_counter()
+    r, _ = ev.evaluate(params, cfg, tasks, args.episodes, args.seeds, full_length=full)
+    wall = time.perf_counter() - t0
+    n = args.episodes * args.seeds
+    total_s = sum(r[name]["seconds"] for name in tasks)
+    total_n = n * len(tasks)
     for name in tasks:
-        t0 = time.perf_counter()
-        full = not args.ckpt
-        ev.evaluate(params, cfg, (name,), args.episodes, args.seeds, full_length=full)  # compiles
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        r, _ = ev.evaluate(params, cfg, (name,), args.episodes, args.seeds, full_length=full)
-        dt = time.perf_counter() - t0
-        n = args.episodes * args.seeds
-        res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "compile_s": compile_s,
-                              "mean_steps": r[name]["mean_steps"], "success": r[name]["success_mean"]}
-        total_n, total_s = total_n + n, total_s + dt
+        dt = r[name]["seconds"]
+        res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "mean_steps": r[name]["mean_steps"],
+                              "success": r[name]["success_mean"]}
         print(json.dumps({name: res["tasks"][name]}), flush=True)
+    res["compile_s"] = wall - total_s
+    res["wall_s"] = wall
     res["episodes_per_second"] = total_n / total_s
     res["projected_1350_episodes_s"] = 1350 / res["episodes_per_second"]
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
-    print(json.dumps({k: res[k] for k in ("device", "episodes_per_second", "projected_1350_episodes_s")}))
+    print(json.dumps({k: res[k] for k in ("device", "compile_s", "episodes_per_second", "projected_1350_episodes_s")}))
 
 
 if __name__ == "__main__":

@@ -122,9 +122,10 @@ def cmd_generate(args) -> int:
     except dataset.DatasetError as e:
         raise BadInput(str(e)) from None
     with writer:
-        for ti, task in enumerate(tasks):
+        fns = generate.demo_programs(tasks, cfg.sim)  # all tasks compile side by side
+        for ti, (task, fn) in enumerate(zip(tasks, fns)):
             ok = 0
-            for shard in generate.demo_shards(task, cfg.sim, args.episodes, seed=args.seed + 1000 * ti):
+            for shard in generate.demo_shards(task, cfg.sim, args.episodes, seed=args.seed + 1000 * ti, fn=fn):
                 writer.add_shard(task.name, shard)
                 ok += int(shard["success"].sum())
                 bar.update(len(shard["success"]), task.name)

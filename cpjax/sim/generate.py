@@ -8,12 +8,13 @@ the full batch (one compiled program) and trimmed.
 
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpjax._compile import compile_all
 from cpjax.sim import rollout
 from cpjax.sim.tasks.base import Task
 
@@ -48,10 +49,20 @@ def demo_to_arrays(task: Task, demo: rollout.Demo, episodes: np.ndarray) -> dict
     return out
 
 
-def demo_shards(task: Task, sim, episodes: int, seed: int = 0) -> Iterator[dict[str, np.ndarray]]:
-    """Yield the task's demonstrations batch by batch (`sim` is a config.SimConfig)."""
-    world = task.world(sim.scene)
-    fn = rollout.demo_fn(world, task, rollout_config(sim))
+def demo_programs(tasks: Sequence[Task], sim) -> list:
+    """Compiled batched demo functions (keys [batch, 2], variations [batch]) -> Demo, one a
+    task, compiled side by side (`sim` is a config.SimConfig)."""
+    lowered = []
+    for task in tasks:
+        keys, variations = episode_keys(0, task, 0, sim.batch)
+        lowered.append(rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations))
+    return compile_all(lowered)
+
+
+def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:
+    """Yield the task's demonstrations batch by batch (`sim` is a config.SimConfig); `fn` is
+    its compiled demo function from `demo_programs`, compiled here when not given."""
+    fn = demo_programs([task], sim)[0] if fn is None else fn
     for start in range(0, episodes, sim.batch):
         n = min(sim.batch, episodes - start)
         keys, variations = episode_keys(seed, task, start, sim.batch)

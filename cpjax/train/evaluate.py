@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpjax._compile import compile_all
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
@@ -95,7 +96,7 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
     """
     from cpjax.sim.tasks import get_task
 
-    results, videos = {}, {}
+    results, videos, inputs, lowered = {}, {}, [], []
     for ti, name in enumerate(tasks):
         task = get_task(name)
         world = task.world(cfg.sim.scene)
@@ -103,9 +104,14 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         keys, variations = jnp.concatenate(ks), jnp.concatenate(vs)
         instr = [task.instruction(int(v)) for v in np.asarray(variations)]
         tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
+        args = (params, keys, variations, jnp.asarray(tok), jnp.asarray(mask))
+        inputs.append(args)
+        lowered.append(eval_fn(world, task, cfg, video > 0, full_length).lower(*args))
+    programs = compile_all(lowered)  # every task's sweep compiles side by side
+    for name, fn, args in zip(tasks, programs, inputs):
+        variations = args[2]
         t0 = time.time()
-        out = jax.device_get(eval_fn(world, task, cfg, video > 0, full_length)(params, keys, variations, jnp.asarray(tok),
-                                                                 jnp.asarray(mask)))
+        out = jax.device_get(fn(*args))
         dt = time.time() - t0
         succ = np.asarray(out.success).reshape(seeds, episodes)
         per_seed = succ.mean(axis=1)
