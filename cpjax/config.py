@@ -88,7 +88,7 @@ PRESETS = {
         "cpu_tiny",
         sim=SimConfig(batch=4),
         net=NetConfig(image_size=64, patch=8, width=64, heads=4, depth_view=1, depth_joint=1, im_channels=16,
-                      text_depth=1, head_hidden=64),
+                      text_depth=1, head_hidden=64, remat=False),
         # No yaw augmentation at this size: with a handful of demos the tiny network cannot
         # read a +-45 degree scene rotation back out, and every expert keypose has yaw 0.
         train=TrainConfig(tasks="push_buttons", episodes=32, batch=8, steps=600, lr=4e-3, warmup=20, aug_yaw=0.0,
@@ -99,7 +99,7 @@ PRESETS = {
         "gpu_small",
         sim=SimConfig(batch=256),
         net=NetConfig(image_size=112, patch=8, width=256, heads=8, depth_view=2, depth_joint=2, im_channels=32,
-                      head_hidden=256, bf16=True),
+                      head_hidden=256, bf16=True, remat=False),
         train=TrainConfig(episodes=100, batch=64, steps=2000, lr=2e-3, warmup=100, log_every=50, ckpt_every=500),
         eval=EvalConfig(episodes=25, seeds=3, max_steps=25),
     ),

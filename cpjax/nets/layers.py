@@ -142,16 +142,17 @@ def init_blocks(key: jax.Array, n: int, d: int, heads: int, head_dim: int, mlp_r
     return jax.vmap(one)(jax.random.split(key, n))
 
 
-def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None) -> jax.Array:
+def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, remat: bool = False) -> jax.Array:
     """Apply stacked blocks in sequence with `lax.scan` (compile time flat in depth).
-    [B, T, D] -> [B, T, D]."""
+    [B, T, D] -> [B, T, D]. remat: recompute each block's activations in the backward pass
+    (only the block inputs are stored)."""
 
     def body(x, bp):
         x = x + attention(bp.attn, layer_norm(bp.norm1, x), heads, mask)
         x = x + mlp(bp.mlp, layer_norm(bp.norm2, x))
         return x, None
 
-    x, _ = jax.lax.scan(body, x, p)
+    x, _ = jax.lax.scan(jax.checkpoint(body) if remat else body, x, p)
     return x
 
 

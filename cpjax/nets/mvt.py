@@ -46,6 +46,10 @@ class NetConfig:
     rot_bins: int = 72  # 5-degree Euler bins (RVT-2)
     zoom: float = 4.0  # stage 2 renders the cloud scaled by this about stage 1's point
     bf16: bool = False  # compute in bfloat16 (parameters and optimizer state stay float32)
+    # Recompute the full-resolution stem and each transformer block in the backward pass
+    # instead of storing their activations: at the paper's sizes the stored activations are
+    # about 2 GB a sample without it (XLA's count on the CPU, batch 4) and 0.7 with blocks alone.
+    remat: bool = True
 
     @property
     def tokens(self) -> int:
@@ -110,6 +114,13 @@ class MVTOut(NamedTuple):
     feats: jax.Array  # [B, V, S/p, S/p, C] coarse features for the heads
 
 
+def _stem(p: MVTParams, x: jax.Array, patch: int) -> jax.Array:
+    """Full-resolution pixels [N, S, S, 10] -> patch features [N, g, g, C]."""
+    x = jax.nn.gelu(layers.group_norm(p.inp_norm, layers.conv(p.inp, x), groups=4))
+    x = layers.conv(p.patch, x, stride=patch, padding="VALID")
+    return jax.nn.gelu(layers.group_norm(p.patch_norm, x, groups=4))
+
+
 def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lang_mask: jax.Array,
         cfg: NetConfig) -> MVTOut:
     """One stage. views [B, V, S, S, 10], proprio [B, 4], lang [B, L, D] token features with
@@ -121,21 +132,19 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
     p = layers.cast(p, dt)
     g = s // cfg.patch  # tokens a side
     with jax.named_scope("patchify"):
-        x = views.reshape(b * v, s, s, ch).astype(dt)  # [B*V, S, S, 10]
-        x = jax.nn.gelu(layers.group_norm(p.inp_norm, layers.conv(p.inp, x), groups=4))
-        x = layers.conv(p.patch, x, stride=cfg.patch, padding="VALID")  # [B*V, g, g, C]
-        x = jax.nn.gelu(layers.group_norm(p.patch_norm, x, groups=4)).reshape(b, v, g * g, -1)
+        stem = jax.checkpoint(_stem, static_argnums=(2,)) if cfg.remat else _stem
+        x = stem(p, views.reshape(b * v, s, s, ch).astype(dt), cfg.patch).reshape(b, v, g * g, -1)
         k = jnp.clip(jnp.round(proprio[:, 3]).astype(jnp.int32), 0, MAX_KEYFRAMES - 1)
         pr = layers.linear(p.proprio, proprio[:, :3].astype(dt)) + p.step_embed[k]  # [B, C]
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
     with jax.named_scope("within_view"):
-        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads).reshape(b, v * g * g, -1)
+        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat).reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
         n_lang = lang.shape[1]
         xl = jnp.concatenate([layers.linear(p.lang, lang.astype(dt)), x], axis=1)  # [B, L + V*N, D]
         mask = jnp.concatenate([lang_mask, jnp.ones((b, v * g * g), bool)], axis=1)
-        x = layers.blocks(p.joint_blocks, xl, cfg.heads, mask)[:, n_lang:]
+        x = layers.blocks(p.joint_blocks, xl, cfg.heads, mask, remat=cfg.remat)[:, n_lang:]
         x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
     with jax.named_scope("upsample"):
         low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]

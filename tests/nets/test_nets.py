@@ -115,6 +115,27 @@ def test_mvt_heads_and_policy_shapes():
         mvt.mvt(params.stage1, views[:, :, :8, :8], proprio, lang, mask, CFG)
 
 
+def test_remat_changes_memory_not_gradients():
+    # Recomputing the stem and the blocks in the backward pass is the same function: the same
+    # gradients to float rounding, while XLA stores fewer activations.
+    params = policy.init_policy(KEY, CFG)
+    views, proprio, tok, mask = _inputs()
+    lang = policy.encode(params, tok, mask, CFG)
+
+    def loss(p, cfg):
+        return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, cfg).heatmap ** 2)
+
+    grads = {r: jax.jit(jax.grad(lambda p: loss(p, dataclasses.replace(CFG, remat=r))))(params.stage1)
+             for r in (False, True)}
+    for a, b in zip(jax.tree.leaves(grads[False]), jax.tree.leaves(grads[True])):
+        a, b = np.asarray(a), np.asarray(b)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+    # The residuals a backward pass keeps are the leaves of the vjp closure.
+    saved = {r: sum(x.size for x in jax.tree.leaves(jax.vjp(lambda p: loss(p, dataclasses.replace(CFG, remat=r)),
+                                                            params.stage1)[1])) for r in (False, True)}
+    assert saved[True] < 0.5 * saved[False], saved
+
+
 def test_rotation_heads_are_autoregressive():
     # y's logits depend on x's bin, z's on x's and y's: teacher forcing with other bins
     # changes y and z but never x.
