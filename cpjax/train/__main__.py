@@ -2,6 +2,7 @@
 
     python -m cpjax.train [--config cpu_tiny|gpu_small|paper] [--set section.field=value ...]
                           [--out runs/NAME] [--data DIR] [--resume] [--no-eval] [--video N]
+                          [--coordinator HOST:PORT --num-processes N --process-id I]
 
 1. demos: the config's tasks x train.episodes expert demonstrations, generated into
    data/demos/<hash of tasks, count, seed and simulator config> unless already there;
@@ -9,6 +10,10 @@
 3. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
    results.json and results.md (a Markdown table) in --out, the table on stdout, then one
    last line of JSON with the timings.
+
+Several hosts: run the same command on each with process 0's address as --coordinator, the
+host count and each host's own id (cpjax.train.distributed); all their devices train one
+data-parallel step and share the evaluation's environments, and process 0 writes the files.
 
 Bad input (unknown preset, field, task or variant, malformed value, a missing or corrupt
 dataset shard, a checkpoint from another config) prints one line naming it and exits 2; a
@@ -102,9 +107,27 @@ def _eval_progress(task, seconds):
     sys.stderr.write(f"evaluate {task}: {seconds:.1f}s\n")
 
 
+def _join(args) -> None:
+    """Join a multi-process run when --coordinator is given (before JAX touches a device)."""
+    if args.coordinator is None:
+        if args.num_processes != 1 or args.process_id != 0:
+            raise BadInput("--num-processes and --process-id need --coordinator HOST:PORT")
+        return
+    from cpjax.train import distributed
+
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+
+
 def cmd_train(args) -> int:
     cfg = _config(args.config, args.set)
+    _join(args)
     import jax
+    from jax.experimental import multihost_utils
+
+    from cpjax.train.distributed import is_writer
 
     from cpjax.train import checkpoint, data, loop
     from cpjax.train.evaluate import evaluate
@@ -124,7 +147,12 @@ def cmd_train(args) -> int:
     from cpjax.sim import dataset
 
     try:
-        data.ensure_demos(data_dir, tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim, demo_progress)
+        # Process 0 first; the others then find its demos (shared disk) or make the same ones.
+        for turn in (True, False):
+            if is_writer() == turn:
+                data.ensure_demos(data_dir, tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim, demo_progress)
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"demos {turn}")
     except dataset.DatasetError as e:
         raise BadInput(str(e)) from None
     if counts:
@@ -145,12 +173,14 @@ def cmd_train(args) -> int:
     if not args.no_eval:
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
                                    _eval_progress)
-        print(_write_results(out, results, videos))
+        if is_writer():
+            print(_write_results(out, results, videos))
         report["eval_seconds"] = round(time.time() - t0 - t_demos - t_train, 1)
         report["success"] = {k: r["success_mean"] for k, r in results.items()}
         report["average_success"] = sum(report["success"].values()) / len(results)
     report["total_seconds"] = round(time.time() - t0, 1)
-    print(json.dumps(report))
+    if is_writer():
+        print(json.dumps(report))
     return 0
 
 
@@ -209,6 +239,9 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--no-eval", action="store_true", help="skip the evaluation sweep")
     p.add_argument("--video", type=int, default=0, help="write this many evaluation rollouts a task as mp4")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="multi-host: process 0's address")
+    p.add_argument("--num-processes", type=int, default=1, help="multi-host: how many processes (hosts)")
+    p.add_argument("--process-id", type=int, default=0, help="multi-host: this process's id, 0..N-1")
     return _guarded(cmd_train, p.parse_args(argv))
 
 

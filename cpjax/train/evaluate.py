@@ -19,12 +19,16 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import NamedSharding, PartitionSpec as P
 
 from cpjax._compile import compile_all
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
 from cpjax.sim.scene import CAMERA_NAMES
+from cpjax.train.distributed import global_array, local_value
+from cpjax.train.step import make_mesh
 
 
 class EvalOut(NamedTuple):
@@ -40,11 +44,13 @@ def rollout_config(cfg) -> rollout.RolloutConfig:
 
 
 @functools.lru_cache(maxsize=None)
-def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False):
+def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, mesh=None):
     """Jitted (params, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut.
 
     full_length: simulate all max_steps even when every episode has ended (ended episodes
-    still only hold their state): the sweep's worst-case time, for benchmarks."""
+    still only hold their state): the sweep's worst-case time, for benchmarks.
+    mesh: a 1-D device mesh ("data"); the E environments are split over its devices (E a
+    multiple of its size), each device stepping its own slice; parameters are replicated."""
     rc = rollout_config(cfg)
     net, max_steps = cfg.net, cfg.eval.max_steps
     front = CAMERA_NAMES.index("front")
@@ -81,38 +87,56 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False):
         if video:
             last = on(lambda x: rollout.observe(world, x, rc))(st)
             frames = frames.at[i].set(last.rgb[:, front])
-        return EvalOut(succ, n, st.failed, frames if video else None)
+        return succ, n, st.failed, frames
 
-    return jax.jit(run)
+    if mesh is not None and mesh.size > 1:
+        env = P("data")
+        run = jax.shard_map(run, mesh=mesh, in_specs=(P(), env, env, env, env),
+                            out_specs=(env, env, env, P(None, "data") if video else P()), check_vma=False)
+
+    def program(params, keys, variations, tokens, mask):
+        succ, n, failed, frames = run(params, keys, variations, tokens, mask)
+        return EvalOut(succ, n, failed, frames if video else None)
+
+    return jax.jit(program)
 
 
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
-             full_length: bool = False):
+             full_length: bool = False, mesh=None):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
     first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
 
     Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
-    batch of E = episodes x seeds.
+    batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
+    every process, see cpjax.train.distributed).
     """
     from cpjax.sim.tasks import get_task
 
+    mesh = make_mesh() if mesh is None else mesh
+    rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
+    params = jax.tree.map(lambda x: global_array(local_value(x), rep), params)
+    e = episodes * seeds
+    e_pad = -(-e // mesh.size) * mesh.size  # whole slices per device; the padding repeats episode 0
     results, videos, inputs, lowered = {}, {}, [], []
     for ti, name in enumerate(tasks):
         task = get_task(name)
         world = task.world(cfg.sim.scene)
         ks, vs = zip(*[episode_keys(cfg.eval.seed + 1000 * s + ti, task, 0, episodes) for s in range(seeds)])
-        keys, variations = jnp.concatenate(ks), jnp.concatenate(vs)
-        instr = [task.instruction(int(v)) for v in np.asarray(variations)]
+        keys, variations = np.concatenate(ks), np.concatenate(vs)
+        instr = [task.instruction(int(v)) for v in variations]
         tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
-        args = (params, keys, variations, jnp.asarray(tok), jnp.asarray(mask))
-        inputs.append(args)
-        lowered.append(eval_fn(world, task, cfg, video > 0, full_length).lower(*args))
+        pad = lambda a: np.concatenate([a, np.repeat(a[:1], e_pad - e, axis=0)])  # noqa: E731
+        args = (params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
+        inputs.append((args, variations))
+        lowered.append(eval_fn(world, task, cfg, video > 0, full_length, mesh).lower(*args))
     programs = compile_all(lowered)  # every task's sweep compiles side by side
-    for name, fn, args in zip(tasks, programs, inputs):
-        variations = args[2]
+    for name, fn, (args, variations) in zip(tasks, programs, inputs):
         t0 = time.time()
-        out = jax.device_get(fn(*args))
+        out = fn(*args)
+        out = jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), out)
         dt = time.time() - t0
+        out = EvalOut(out.success[:e], out.steps[:e], out.failed[:e],
+                      None if out.frames is None else out.frames[:, :e])
         succ = np.asarray(out.success).reshape(seeds, episodes)
         per_seed = succ.mean(axis=1)
         var = np.asarray(variations)

@@ -3,6 +3,7 @@ and guards against non-finite losses (impure: file I/O and terminal output)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -10,10 +11,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import numpy as np
 
 from cpjax.progress import Progress
 from cpjax.train import checkpoint, data
+from cpjax.train.distributed import is_writer, local_value
 from cpjax.train.step import TrainState, init_state, make_mesh, make_train_step, replicate
 
 CKPT_NAME = "checkpoint"
@@ -33,7 +34,8 @@ class TrainResult(NamedTuple):
 
 
 def _scalars(m: dict) -> dict:
-    return {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in jax.device_get(m).items()}
+    m = {k: local_value(v) for k, v in m.items()}
+    return {k: (bool(v) if v.dtype == bool else float(v)) for k, v in m.items()}
 
 
 def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True) -> TrainResult:
@@ -53,17 +55,19 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
         state = checkpoint.restore(ckpt, state, cfg)
     elif ckpt.exists():
         raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    writer = is_writer()  # in a multi-process run, process 0 writes
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
     state = replicate(state, mesh)
     samples, index = replicate(samples, mesh), replicate(index, mesh)
     step_fn = make_train_step(cfg, mesh, state.params)
 
-    start = int(state.step)
+    start = int(local_value(state.step))
     total = cfg.train.steps
-    bar = Progress(total, "train", start, progress)
+    bar = Progress(total, "train", start, progress and writer)
     t0 = time.time()
     t_first, last = None, {}
-    with open(out / METRICS_NAME, "a") as log:
+    with (open(out / METRICS_NAME, "a") if writer else contextlib.nullcontext()) as log:
         for i in range(start, total):
             state, metrics = step_fn(state, samples, index)
             if t_first is None:
@@ -75,14 +79,15 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
                 if not last["finite"]:
                     bar.close()
                     bad = sorted(k for k, v in last.items() if isinstance(v, float) and not math.isfinite(v))
-                    raise TrainError(f"non-finite training step {int(state.step) + 1}: {', '.join(bad) or 'loss'} "
+                    raise TrainError(f"non-finite training step {int(local_value(state.step)) + 1}: {', '.join(bad) or 'loss'} "
                                      f"= {', '.join(str(last[k]) for k in bad)}; stopped, the last good checkpoint "
                                      f"is {ckpt if ckpt.exists() else 'none (none was written yet)'}")
-                log.write(json.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
-                log.flush()
+                if writer:
+                    log.write(json.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
+                    log.flush()
                 bar.show(done, f"loss {last['total']:.3f}")
-            if done % cfg.train.ckpt_every == 0 or done == total:
-                checkpoint.save(ckpt, state, cfg)
+            if writer and (done % cfg.train.ckpt_every == 0 or done == total):
+                checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg)
     jax.block_until_ready(state)
     dt = time.time() - t0
     n_after = total - start - 1

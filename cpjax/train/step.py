@@ -27,6 +27,7 @@ from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
 from cpjax.train import data
+from cpjax.train.distributed import global_array
 
 
 class TrainState(NamedTuple):
@@ -120,7 +121,7 @@ def make_train_step(cfg, mesh, params):
     device and the CPU run the same program)."""
     bsz = cfg.train.batch
     if bsz % mesh.size:
-        raise ValueError(f"train.batch={bsz} must be a multiple of the {mesh.size} local devices")
+        raise ValueError(f"train.batch={bsz} must be a multiple of the {mesh.size} devices")
     opt = make_optimizer(cfg, params)
     lr = schedule(cfg)
 
@@ -142,13 +143,15 @@ def make_train_step(cfg, mesh, params):
     return jax.jit(step, donate_argnums=(0,))
 
 
-def make_mesh():
-    """A 1-D mesh "data" over every local device."""
-    return jax.sharding.Mesh(np.array(jax.local_devices()), ("data",))
+def make_mesh(devices=None):
+    """A 1-D mesh "data" over `devices` (default: every device of every process)."""
+    return jax.sharding.Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
 
 
 def replicate(tree, mesh):
-    return jax.device_put(tree, NamedSharding(mesh, P()))
+    """Every leaf, whole, on every device of `mesh` (which may span processes)."""
+    sharding = NamedSharding(mesh, P())
+    return jax.tree.map(lambda x: global_array(x, sharding), tree)
 
 
 __all__ = ["Prepared", "TrainState", "batch_sharding", "init_state", "loss_fn", "make_mesh", "make_optimizer",
