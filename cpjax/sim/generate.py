@@ -2,8 +2,9 @@
 
 Episode i of a task always gets the key fold_in(PRNGKey(seed), i) and a variation drawn from
 fold_in(PRNGKey(seed + 1), i), whatever the batch size: the same seed gives the same episodes
-and, since the dataset writer is deterministic, the same bytes. A short last batch is padded to
-the full batch (one compiled program) and trimmed.
+and, since the dataset writer is deterministic, the same bytes. A batch holds sim.batch
+environments (fewer when fewer episodes are asked for); a short last batch is padded to the
+full batch (one compiled program) and trimmed.
 """
 
 from __future__ import annotations
@@ -49,12 +50,17 @@ def demo_to_arrays(task: Task, demo: rollout.Demo, episodes: np.ndarray) -> dict
     return out
 
 
-def demo_programs(tasks: Sequence[Task], sim) -> list:
-    """Compiled batched demo functions (keys [batch, 2], variations [batch]) -> Demo, one a
-    task, compiled side by side (`sim` is a config.SimConfig)."""
+def batch_size(sim, episodes: int) -> int:
+    """Environments a batch: sim.batch, or fewer when fewer episodes are asked for."""
+    return max(1, min(sim.batch, episodes))
+
+
+def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
+    """Compiled batched demo functions (keys [b, 2], variations [b]) -> Demo, one a task, for
+    b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig)."""
     lowered = []
     for task in tasks:
-        keys, variations = episode_keys(0, task, 0, sim.batch)
+        keys, variations = episode_keys(0, task, 0, batch_size(sim, episodes))
         lowered.append(rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations))
     return compile_all(lowered)
 
@@ -62,10 +68,11 @@ def demo_programs(tasks: Sequence[Task], sim) -> list:
 def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:
     """Yield the task's demonstrations batch by batch (`sim` is a config.SimConfig); `fn` is
     its compiled demo function from `demo_programs`, compiled here when not given."""
-    fn = demo_programs([task], sim)[0] if fn is None else fn
-    for start in range(0, episodes, sim.batch):
-        n = min(sim.batch, episodes - start)
-        keys, variations = episode_keys(seed, task, start, sim.batch)
+    fn = demo_programs([task], sim, episodes)[0] if fn is None else fn
+    b = batch_size(sim, episodes)
+    for start in range(0, episodes, b):
+        n = min(b, episodes - start)
+        keys, variations = episode_keys(seed, task, start, b)
         demo = fn(keys, variations)
         demo = jax.tree.map(lambda x: x[:n], demo)
         yield demo_to_arrays(task, demo, np.arange(start, start + n))

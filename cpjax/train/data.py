@@ -71,7 +71,7 @@ def ensure_demos(root: str | os.PathLike, tasks: tuple[str, ...], episodes: int,
     meta = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)}
     with dataset.DatasetWriter(path, meta=json.loads(json.dumps(meta, default=str))) as w:
         objs = [get_task(name) for name in tasks]
-        fns = generate.demo_programs(objs, sim)  # all tasks compile side by side
+        fns = generate.demo_programs(objs, sim, episodes)  # all tasks compile side by side
         for i, (task, fn) in enumerate(zip(objs, fns)):
             for shard in generate.demo_shards(task, sim, episodes, seed=seed + 1000 * i, fn=fn):
                 w.add_shard(task.name, shard)
