@@ -4,6 +4,7 @@
 # jobs, writing JSON and logs under $OUT.
 #   sim: physics, cameras, demos/s (stack_blocks), MuJoCo C;  demos: demos/s of all 3 tasks;
 #   optim: LAMB at 72M parameters;  render: point-cloud views;  train / eval: policy throughput;
+#   tasks: every registered task's expert, 100 episodes each, in one generate command;
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end.
 # SIM_TIMEOUT (default 540) bounds the sim job, so several jobs fit one 10-minute call.
 set -u
@@ -21,6 +22,8 @@ for job in "$@"; do
     render) timeout 200 python3 benchmarks/render_throughput.py --out "$OUT/render.json" 2>&1 | tail -20 | tee "$OUT/render.log" ;;
     train) timeout 400 python3 benchmarks/train_throughput.py --out "$OUT/train.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/train.log" ;;
     eval) timeout 300 python3 benchmarks/eval_throughput.py --out "$OUT/eval.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/eval.log" ;;
+    tasks) timeout "${TASKS_TIMEOUT:-590}" python3 -m cpjax.sim generate --tasks all --episodes 100 --config gpu_small \
+           --set sim.batch=100 --out /tmp/demos_all 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -i -e warp -e '^generate \[' | tee "$OUT/tasks.log" ;;
     pipeline) timeout 590 python3 -m cpjax.train --config gpu_small --out "$OUT/run" 2>"$OUT/pipeline.err" | tee "$OUT/pipeline.log";
               rm -rf "$OUT/run/checkpoint"; tail -c 3000 "$OUT/pipeline.err" ;;
     *) echo "unknown job $job" ;;

@@ -39,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     sub.add_parser("tasks", help="list the tasks")
 
     g = sub.add_parser("generate", help="generate expert demonstrations")
-    g.add_argument("--tasks", required=True, help="comma-separated task names")
+    g.add_argument("--tasks", required=True, help="comma-separated task names, or all")
     g.add_argument("--episodes", type=int, required=True, help="episodes per task")
     g.add_argument("--config", default="cpu_tiny", help="preset: cpu_tiny, gpu_small, paper")
     g.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override, e.g. sim.batch=8")
@@ -68,6 +68,10 @@ def _task(name: str):
 
 
 def _tasks(names: str):
+    if names.strip() == "all":
+        from cpjax.sim.tasks import TASKS
+
+        return list(TASKS.values())
     out = [_task(n) for n in names.split(",") if n.strip()]
     if not out:
         raise BadInput("no task given: --tasks needs at least one name")

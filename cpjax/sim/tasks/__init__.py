@@ -3,17 +3,39 @@
 from __future__ import annotations
 
 from cpjax.sim.tasks.base import Task
+from cpjax.sim.tasks.close_jar import CloseJar
+from cpjax.sim.tasks.insert_onto_square_peg import InsertOntoSquarePeg
+from cpjax.sim.tasks.light_bulb_in import LightBulbIn
+from cpjax.sim.tasks.meat_off_grill import MeatOffGrill
 from cpjax.sim.tasks.open_drawer import OpenDrawer
+from cpjax.sim.tasks.place_cups import PlaceCups
+from cpjax.sim.tasks.place_shape_in_shape_sorter import PlaceShapeInShapeSorter
+from cpjax.sim.tasks.place_wine_at_rack_location import PlaceWineAtRackLocation
 from cpjax.sim.tasks.push_buttons import PushButtons
+from cpjax.sim.tasks.put_groceries_in_cupboard import PutGroceriesInCupboard
+from cpjax.sim.tasks.put_item_in_drawer import PutItemInDrawer
+from cpjax.sim.tasks.put_money_in_safe import PutMoneyInSafe
+from cpjax.sim.tasks.reach_and_drag import ReachAndDrag
 from cpjax.sim.tasks.slide_block import SlideBlockToColorTarget
 from cpjax.sim.tasks.stack_blocks import StackBlocks
+from cpjax.sim.tasks.stack_cups import StackCups
+from cpjax.sim.tasks.sweep_to_dustpan_of_size import SweepToDustpanOfSize
 from cpjax.sim.tasks.turn_tap import TurnTap
 
 # Registration order builds the instruction vocabulary: new tasks are appended, never inserted.
-TASKS: dict[str, Task] = {t.name: t for t in (PushButtons(), SlideBlockToColorTarget(), StackBlocks(), OpenDrawer(),
-                                              TurnTap())}
+TASKS: dict[str, Task] = {t.name: t for t in (
+    PushButtons(), SlideBlockToColorTarget(), StackBlocks(), OpenDrawer(), TurnTap(), CloseJar(), ReachAndDrag(),
+    InsertOntoSquarePeg(), MeatOffGrill(), PlaceCups(), PlaceWineAtRackLocation(), PutGroceriesInCupboard(),
+    PutItemInDrawer(), PutMoneyInSafe(), LightBulbIn(), PlaceShapeInShapeSorter(), StackCups(), SweepToDustpanOfSize(),
+)}
 ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_target",
-           "stack blocks": "stack_blocks", "open drawer": "open_drawer", "turn tap": "turn_tap"}
+           "stack blocks": "stack_blocks", "open drawer": "open_drawer", "turn tap": "turn_tap",
+           "close jar": "close_jar", "drag stick": "reach_and_drag", "insert peg": "insert_onto_square_peg",
+           "meat off grill": "meat_off_grill", "place cups": "place_cups",
+           "place wine": "place_wine_at_rack_location", "put in cupboard": "put_groceries_in_cupboard",
+           "put in drawer": "put_item_in_drawer", "put in safe": "put_money_in_safe",
+           "screw bulb": "light_bulb_in", "sort shape": "place_shape_in_shape_sorter",
+           "stack cups": "stack_cups", "sweep to dustpan": "sweep_to_dustpan_of_size"}
 
 
 def get_task(name: str) -> Task:
