@@ -48,6 +48,9 @@ TEX_NONE, TEX_CHECKER, TEX_STRIPES = 0, 1, 2
 
 OBJECT_CONTACT = 'contype="1" conaffinity="7"'
 NO_CONTACT = 'contype="0" conaffinity="0"'
+# Fixtures that objects rest on or are pushed against (shelves, floors, mouths), like the
+# table's contact plane: they meet objects only.
+STATIC_CONTACT = 'contype="4" conaffinity="0"'
 # Handles and levers: touched by the hand and fingers only (their contype 1 meets the hand's
 # conaffinity 1; conaffinity 0 spares pairs with the table and with each other).
 HAND_ONLY_CONTACT = 'contype="1" conaffinity="0"'
@@ -107,7 +110,7 @@ def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_
     <geom name="table_base" type="box" pos="0.2 0 {(TABLE_Z - 0.05) / 2}" size="0.5 0.65 {(TABLE_Z - 0.05) / 2}"
           rgba="0.3 0.25 0.2 1" {NO_CONTACT}/>
     <geom name="table_contact" type="plane" size="0.6 0.75 0.1" pos="0.2 0 {TABLE_Z}" group="3"
-          contype="4" conaffinity="0"/>
+          {STATIC_CONTACT}/>
     {cams}
     {robot.mjcf(ROBOT_BASE)}
     {task_xml}

@@ -51,7 +51,6 @@ TURN = 1.2  # screwing turn (rad), clockwise seen from above: the hand's yaw dec
 SUCCESS_XY, SUCCESS_Z = 0.02, 0.015
 # Top-down yaw at which the wrist (joint 7) sits mid-range (see turn_tap): joint 7 ~ 0.785 - yaw.
 WRIST_NEUTRAL_YAW = math.pi / 4
-STATIC_CONTACT = 'contype="4" conaffinity="0"'  # like the table's: meets objects only
 
 
 class Info(NamedTuple):
@@ -87,7 +86,7 @@ class CloseJar(base.Task):
                 f'<geom name="jar{i}_neck" type="cylinder" pos="0 0 {JAR_H + NECK_H / 2}" size="{NECK_R} {NECK_H / 2}" '
                 f'rgba="0.85 0.85 0.88 1" {scene.NO_CONTACT}/>'
                 f'<geom name="jar{i}_mouth" type="box" pos="0 0 {JAR_TOP - 0.005}" '
-                f'size="{MOUTH_HALF} {MOUTH_HALF} 0.005" group="3" {STATIC_CONTACT}/></body>')
+                f'size="{MOUTH_HALF} {MOUTH_HALF} 0.005" group="3" {scene.STATIC_CONTACT}/></body>')
         out.append(
             f'<body name="lid" pos="0 -0.15 {scene.TABLE_Z + LID_HALF}"><freejoint/>'
             f'<geom name="lid_box" type="box" size="{LID_BOX} {LID_BOX} {LID_HALF}" mass="0.05" group="3" '

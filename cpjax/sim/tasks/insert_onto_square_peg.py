@@ -45,7 +45,6 @@ DROP = 0.005  # released this far above where it rests
 SUCCESS_XY = 0.02
 BASE_REGION = ((0.3, 0.36), (-0.08, 0.08))  # base centre (x, y)
 RING_REGION = ((0.1, 0.16), (-0.18, 0.18))  # ring centre at reset (x, y)
-STATIC_CONTACT = 'contype="4" conaffinity="0"'  # like the table's: meets objects only
 
 
 class Info(NamedTuple):
@@ -72,7 +71,7 @@ class InsertOntoSquarePeg(base.Task):
     def objects_xml(self) -> str:
         out = [f'<body name="peg_base" pos="0.27 0 {scene.TABLE_Z}">',
                (f'<geom name="peg_base_g" type="box" pos="0 0 {BASE_H / 2}" size="{BASE_HX} {BASE_HY} {BASE_H / 2}" '
-                f'rgba="0.55 0.4 0.25 1" {STATIC_CONTACT}/>')]
+                f'rgba="0.55 0.4 0.25 1" {scene.STATIC_CONTACT}/>')]
         for i, y in enumerate(SPOKE_Y):
             out.append(f'<geom name="spoke{i}" type="box" pos="0 {y} {BASE_H + SPOKE_H / 2}" '
                        f'size="{SPOKE_HALF} {SPOKE_HALF} {SPOKE_H / 2}" rgba="1 0 0 1" {scene.NO_CONTACT}/>')

@@ -45,7 +45,6 @@ DROP = 0.004  # the bulb is released this far above its seated height
 TURN = 1.2  # screwing turn (rad), clockwise seen from above: the hand's yaw decreases
 SUCCESS_XY, SUCCESS_Z = 0.015, 0.015
 REGION = ((0.05, 0.36), (-0.26, 0.26))  # lamp and holder centres (x, y)
-STATIC_CONTACT = 'contype="4" conaffinity="0"'  # like the table's: meets objects only
 
 
 class Info(NamedTuple):
@@ -71,13 +70,13 @@ class LightBulbIn(base.Task):
                (f'<geom name="lamp_socket" type="cylinder" pos="0 0 {LAMP_H - 0.006}" size="{SOCKET_R} 0.018" '
                 f'rgba="0.85 0.85 0.87 1" {scene.NO_CONTACT}/>'),
                (f'<geom name="lamp_floor" type="box" pos="0 0 {LAMP_H - 0.005}" size="0.015 0.015 0.005" group="3" '
-                f'{STATIC_CONTACT}/>'),
+                f'{scene.STATIC_CONTACT}/>'),
                "</body>"]
         for i in range(N_HOLDERS):
             out.append(
                 f'<body name="holder{i}" pos="0.1 {0.15 * i} {scene.TABLE_Z}">'
                 f'<geom name="holder{i}_g" type="box" pos="0 0 {HOLDER_H / 2}" '
-                f'size="{HOLDER_HALF} {HOLDER_HALF} {HOLDER_H / 2}" rgba="1 0 0 1" {STATIC_CONTACT}/></body>')
+                f'size="{HOLDER_HALF} {HOLDER_HALF} {HOLDER_H / 2}" rgba="1 0 0 1" {scene.STATIC_CONTACT}/></body>')
             out.append(
                 f'<body name="bulb{i}" pos="0.1 {0.15 * i} {scene.TABLE_Z + HOLDER_H + BULB_BOTTOM}"><freejoint/>'
                 f'<geom name="bulb{i}_glass" type="sphere" size="{GLASS_R}" mass="0.01" rgba="0.95 0.95 0.9 1" '

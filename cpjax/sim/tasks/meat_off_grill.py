@@ -51,7 +51,6 @@ LIFT = 0.1  # lift above the grate
 DROP = 0.005  # released this far above where it rests
 # Top-down yaw at which the wrist (joint 7) sits mid-range (see turn_tap): joint 7 ~ 0.785 - yaw.
 WRIST_NEUTRAL_YAW = math.pi / 4
-STATIC_CONTACT = 'contype="4" conaffinity="0"'  # like the table's: meets objects only
 
 
 class Info(NamedTuple):
@@ -80,7 +79,7 @@ class MeatOffGrill(base.Task):
                (f'<geom name="grill_box" type="box" pos="0 0 {(GRILL_Z - 0.012) / 2}" '
                 f'size="{GRILL_HX} {GRILL_HY} {(GRILL_Z - 0.012) / 2}" rgba="0.15 0.15 0.16 1" {scene.NO_CONTACT}/>'),
                (f'<geom name="grill_grate" type="box" pos="0 0 {GRILL_Z - 0.005}" size="{GRILL_HX} {GRILL_HY} 0.005" '
-                f'group="3" {STATIC_CONTACT}/>')]
+                f'group="3" {scene.STATIC_CONTACT}/>')]
         for i, y in enumerate((-0.08, -0.04, 0.0, 0.04, 0.08)):
             out.append(f'<geom name="grill_bar{i}" type="capsule" fromto="{-GRILL_HX} {y} {GRILL_Z - 0.006} '
                        f'{GRILL_HX} {y} {GRILL_Z - 0.006}" size="0.005" rgba="{metal}" {scene.NO_CONTACT}/>')

@@ -52,7 +52,6 @@ LIFT = SORTER_H + 0.05  # shapes are carried this high (centre above the table)
 # Touches the hand (its contype 1 meets the hand's conaffinity 1) and static fixtures (its
 # conaffinity 4 meets their contype 4), not other objects (contype 1 & conaffinity 4 = 0).
 SHAPE_CONTACT = 'contype="1" conaffinity="4"'
-STATIC_CONTACT = 'contype="4" conaffinity="0"'  # like the table's: meets objects only
 
 
 def _geoms(shape: int, prefix: str, half_z: float, z: float, rgba: str, extra: str) -> list[str]:
@@ -94,7 +93,7 @@ class PlaceShapeInShapeSorter(base.Task):
                (f'<geom name="sorter_box" type="box" pos="0 0 {SORTER_H / 2}" size="{SORTER_HX} {SORTER_HY} '
                 f'{SORTER_H / 2}" rgba="0.8 0.85 0.95 1" {scene.NO_CONTACT}/>'),
                (f'<geom name="sorter_floor" type="box" pos="0 0 {FLOOR_H - 0.005}" size="{SORTER_HX} {SORTER_HY} '
-                f'0.005" group="3" {STATIC_CONTACT}/>')]
+                f'0.005" group="3" {scene.STATIC_CONTACT}/>')]
         for i, (hx, hy) in enumerate(HOLES):
             # The outline is drawn 1 mm proud of the top, at yaw 0.
             hole = _geoms(i, f"hole{i}", 0.001, SORTER_H + 0.001, "0.1 0.1 0.12 1", scene.NO_CONTACT)

@@ -69,7 +69,6 @@ DROP = 0.005
 # posture fails (joint 7, about 0.785 - yaw top-down, nears its limit of -2.9 rad), and
 # nearer 0 the turn needs a half roll more (seen to drive joint 7 to its other limit).
 GRASP_YAW_MID = 3 * math.pi / 4
-STATIC_CONTACT = 'contype="4" conaffinity="0"'
 
 
 class Info(NamedTuple):
@@ -104,7 +103,7 @@ def rack_xml() -> str:
     for i, y in enumerate(SLOT_Y):
         c = (-n[0] * FLOOR_T / 2, FLOOR_Z - n[1] * FLOOR_T / 2)
         out.append(f'<geom name="rack_floor{i}" type="box" pos="{c[0]:.5f} {y} {c[1]:.5f}" {tilt} '
-                   f'size="{SLOT_HX} {SLOT_HY} {FLOOR_T / 2}" rgba="{wood}" {STATIC_CONTACT}/>')
+                   f'size="{SLOT_HX} {SLOT_HY} {FLOOR_T / 2}" rgba="{wood}" {scene.STATIC_CONTACT}/>')
     for k, y in enumerate((-0.15, -0.05, 0.05, 0.15)):  # walls between and beside the cradles
         c = (n[0] * WALL_H / 2, FLOOR_Z + n[1] * WALL_H / 2)
         out.append(f'<geom name="rack_wall{k}" type="box" pos="{c[0]:.5f} {y} {c[1]:.5f}" {tilt} '

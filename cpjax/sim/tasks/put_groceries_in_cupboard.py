@@ -60,7 +60,6 @@ BODIES = tuple(n.replace(" ", "_") for n in NAMES)
 HEIGHTS = np.array([g[4] for g in GROCERIES], np.float32)
 GRIP = 0.015  # grasp point below a grocery's top
 ITEM_CONTACT = 'contype="1" conaffinity="6"'  # hand (2) and static (4), not each other
-STATIC_CONTACT = 'contype="4" conaffinity="0"'
 CUP_HX, CUP_HY, CUP_H = 0.12, 0.2, 0.55  # cupboard outer half depth, half width, height
 WALL = 0.01
 FLOOR_Z = 0.04  # bottom shelf top above the table
@@ -120,7 +119,7 @@ def cupboard_xml() -> str:
     hz = CUP_H / 2
     out = [f'<body name="cupboard" pos="0.45 0 {scene.TABLE_Z}">',
            (f'<geom name="cupboard_floor" type="box" pos="0 0 {FLOOR_Z / 2}" '
-           f'size="{CUP_HX - WALL} {CUP_HY - WALL} {FLOOR_Z / 2}" rgba="{inner}" {STATIC_CONTACT}/>'),
+           f'size="{CUP_HX - WALL} {CUP_HY - WALL} {FLOOR_Z / 2}" rgba="{inner}" {scene.STATIC_CONTACT}/>'),
            (f'<geom name="cupboard_back" type="box" pos="{CUP_HX - WALL / 2} 0 {hz}" size="{WALL / 2} {CUP_HY} {hz}" '
            f'rgba="{wood}" {scene.NO_CONTACT}/>'),
            (f'<geom name="cupboard_roof" type="box" pos="0 0 {CUP_H - WALL / 2}" size="{CUP_HX} {CUP_HY} {WALL / 2}" '

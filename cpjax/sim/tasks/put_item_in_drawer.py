@@ -58,7 +58,6 @@ FLOOR_TOP = -TRAY_HZ + FLOOR_T  # floor's top face (drawer frame, z)
 # handle of the drawer above, 8 cm further in, which the hand must not touch), 1 cm above the
 # floor.
 PLACE_LOCAL = (TRAY_X0 + 0.045, 0.0, FLOOR_TOP + ITEM_HALF + 0.01)
-STATIC_CONTACT = 'contype="4" conaffinity="0"'
 
 
 class Info(NamedTuple):
@@ -88,7 +87,7 @@ def cabinet_xml() -> str:
             f'size="{od.FRONT_T / 2} {od.CAB_HY - 0.01} {od.DRAWER_HZ}" rgba="0.8 0.7 0.55 1" mass="0.3" '
             f'{scene.NO_CONTACT}/>'
             f'<geom name="drawer{i}_floor" type="box" pos="{tray_x} 0 {-TRAY_HZ + FLOOR_T / 2}" '
-            f'size="{od.TRAVEL / 2} {TRAY_HY} {FLOOR_T / 2}" rgba="{tray_rgba}" mass="0.1" {STATIC_CONTACT}/>'
+            f'size="{od.TRAVEL / 2} {TRAY_HY} {FLOOR_T / 2}" rgba="{tray_rgba}" mass="0.1" {scene.STATIC_CONTACT}/>'
             f'<geom name="drawer{i}_back" type="box" pos="{TRAY_X1 - WALL_T / 2} 0 {wall_z}" '
             f'size="{WALL_T / 2} {TRAY_HY} {wall_hz}" rgba="{tray_rgba}" mass="0.03" {scene.NO_CONTACT}/>'
             + "".join(

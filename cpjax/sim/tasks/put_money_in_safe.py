@@ -55,7 +55,6 @@ LIFT = 0.1
 DEPTH = 0.07  # the money's centre ends this far inside the safe's front
 FRONT = 0.07  # the insertion starts with the money's centre this far in front of it
 DROP = 0.005  # the money is let go this far above the shelf
-STATIC_CONTACT = 'contype="4" conaffinity="0"'
 
 
 class Info(NamedTuple):
@@ -91,7 +90,7 @@ def safe_xml() -> str:
         # The bottom shelf is the safe's floor, a plinth from the table up.
         half = top / 2 if i == 0 else WALL / 2
         out.append(f'<geom name="safe_shelf{i}" type="box" pos="0 0 {top - half}" '
-                   f'size="{SAFE_HX - WALL} {SAFE_HY - WALL} {half}" rgba="{inner}" {STATIC_CONTACT}/>')
+                   f'size="{SAFE_HX - WALL} {SAFE_HY - WALL} {half}" rgba="{inner}" {scene.STATIC_CONTACT}/>')
     # The door hangs on the front right edge, swung open by DOOR_OPEN (closed it would run
     # along +y; the hinge turns that to (-sin a, cos a)), a dial on its outer face.
     hinge = (-SAFE_HX, -SAFE_HY)
