@@ -15,12 +15,23 @@ CFG = rollout.RolloutConfig(control=control.ControlConfig(record_every=0), rende
 SEEDS = 3
 
 
-@pytest.fixture(scope="module", params=sorted(TASKS))
+@pytest.fixture(scope="module", params=list(TASKS))
 def task_env(request):
+    """A task, its world, its jitted `sample`, and one compiled run of SEEDS episodes (keys
+    fold_in(11, i), variations 0, n // 2 and n - 1): success at reset and the expert's demo.
+    One MJX program a task keeps the suite's compile time down."""
     task = TASKS[request.param]
     world = task.world()
-    reset = jax.jit(lambda k, v: rollout.reset(world, task, k, v))
-    return task, world, reset
+    sample = jax.jit(lambda k, v: task.sample(world, k, v))
+
+    def one(k, v):
+        st = rollout.reset(world, task, k, v)
+        return task.success(world, st.d, st.ep), rollout.demo(world, task, k, v, CFG)
+
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(11), i))(jnp.arange(SEEDS))
+    variations = jnp.array([0, task.n_variations // 2, task.n_variations - 1], jnp.int32)
+    at_reset, demo = jax.jit(rollout.batched(one))(keys, variations)
+    return task, world, sample, np.asarray(at_reset), demo
 
 
 # RLBench's 18-task suite: name -> (paper short name, variations), in registration order (the
@@ -56,29 +67,24 @@ def test_variation_counts_match_rlbench():
 
 
 def test_sample_is_deterministic_per_seed(task_env):
-    task, world, reset = task_env
-    a = reset(jax.random.PRNGKey(5), jnp.int32(1))
-    b = reset(jax.random.PRNGKey(5), jnp.int32(1))
-    c = reset(jax.random.PRNGKey(6), jnp.int32(1))
-    for x, y in zip(jax.tree.leaves((a.d.qpos, a.ep)), jax.tree.leaves((b.d.qpos, b.ep))):
+    task, world, sample, _, _ = task_env
+    a = sample(jax.random.PRNGKey(5), jnp.int32(1))
+    b = sample(jax.random.PRNGKey(5), jnp.int32(1))
+    c = sample(jax.random.PRNGKey(6), jnp.int32(1))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    moved = np.abs(np.asarray(a.d.qpos) - np.asarray(c.d.qpos)).max() + np.abs(np.asarray(a.ep.body_pos) - np.asarray(c.ep.body_pos)).max()
+    (qa, ea), (qc, ec) = a, c
+    moved = np.abs(np.asarray(qa) - np.asarray(qc)).max() + np.abs(np.asarray(ea.body_pos) - np.asarray(ec.body_pos)).max()
     assert moved > 0.01  # another seed places things elsewhere
 
 
 def test_success_false_at_reset(task_env):
-    task, world, reset = task_env
-    for s in range(SEEDS):
-        st = reset(jax.random.PRNGKey(s), jnp.int32(s % task.n_variations))
-        assert not bool(task.success(world, st.d, st.ep))
+    _, _, _, at_reset, _ = task_env
+    assert at_reset.shape == (SEEDS,) and not at_reset.any(), at_reset
 
 
 def test_expert_succeeds(task_env):
-    task, world, _ = task_env
-    fn = rollout.demo_fn(world, task, CFG)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(11), i))(jnp.arange(SEEDS))
-    variations = jnp.array([0, task.n_variations // 2, task.n_variations - 1], jnp.int32)
-    demo = fn(keys, variations)
+    task, _, _, _, demo = task_env
     assert np.asarray(demo.success).all(), (np.asarray(demo.success), np.asarray(demo.reason))
     assert not np.asarray(demo.failed).any()
     assert np.isfinite(np.asarray(demo.action)).all()
