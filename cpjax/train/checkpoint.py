@@ -20,8 +20,9 @@ import numpy as np
 from cpjax.nets import text
 
 SCHEMA = 1
-# Fields that may differ between a checkpoint and the run that resumes it.
-RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.")
+# Fields that may differ between a checkpoint and the run that resumes it (net.remat changes
+# only what the backward pass stores, not the function or the parameters).
+RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat")
 
 
 class CheckpointError(ValueError):
