@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import cpjax  # noqa: E402,F401  (sets the CPU XLA flags before JAX starts)
 from cpjax._cache import enable_compile_cache  # noqa: E402
@@ -17,9 +19,8 @@ FIRST = ("tests/train/test_end_to_end.py", "tests/train/test_data_parallel.py", 
          "tests/sim/test_tasks.py")
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the group marks
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     def group(item):
         path = item.nodeid.split("::")[0]
         param = getattr(getattr(item, "callspec", None), "params", {}).get("task_env")
