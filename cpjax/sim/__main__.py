@@ -134,9 +134,10 @@ def cmd_generate(args) -> int:
                 writer.add_shard(task.name, shard)
                 ok += int(shard["success"].sum())
                 bar.update(len(shard["success"]), task.name)
+            dt_task = time.time() - t_task
             report[task.name] = {"episodes": args.episodes, "expert_success": ok / args.episodes,
-                                 "seconds": round(time.time() - t_task, 2)}
-            sys.stderr.write(f"{task.name}: expert {ok}/{args.episodes} in {time.time() - t_task:.1f}s\n")
+                                 "seconds": round(dt_task, 2)}
+            sys.stderr.write(f"{task.name}: expert {ok}/{args.episodes} in {dt_task:.1f}s\n")
     dt = time.time() - t0
     print(json.dumps({"out": str(out), "tasks": report, "episodes": total, "seconds": round(dt, 2),
                       "compile_seconds": round(t_compiled - t0, 2),

@@ -363,9 +363,7 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
         d = d.replace(ctrl=jnp.where(k < t_arm, path(k), ctrl_grip))
         return physics_step(m, d, rb)
 
-    d, frames = _run_steps(d, body, cfg.total_steps, cfg, observe)
-    if observe is None or cfg.record_every <= 0:
-        frames = None
+    d, frames = _run_steps(d, body, cfg.total_steps, cfg, observe)  # frames None unless recording
     info = ExecInfo(ok=ok, reason=reason.astype(jnp.int32), pos_err=pe, rot_err=re,
                     grasped=attached(d, rb), frames=frames)
     return d, info

@@ -127,9 +127,8 @@ def cmd_train(args) -> int:
     import jax
     from jax.experimental import multihost_utils
 
-    from cpjax.train.distributed import is_writer
-
     from cpjax.train import checkpoint, data, loop
+    from cpjax.train.distributed import is_writer
     from cpjax.train.evaluate import evaluate
 
     tasks = cfg.train.task_list
