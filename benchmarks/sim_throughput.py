@@ -59,10 +59,10 @@ def physics(world, task, batches, n_steps, results, save):
         d, bp = _batch(st.d, b), _batch(st.ep.body_pos, b)
         try:
             first, t = timed(fn, d, bp)
-            out.append({"batch": b, "steps": n_steps, "compile_s": round(first - t, 2), "seconds": t,
+            out.append({"task": task.name, "ngeom": world.mj_model.ngeom, "batch": b, "steps": n_steps, "compile_s": round(first - t, 2), "seconds": t,
                         "steps_per_s": b * n_steps / t})
         except Exception as e:  # noqa: BLE001  (report, keep measuring)
-            out.append({"batch": b, "error": str(e).splitlines()[0][:300]})
+            out.append({"task": task.name, "batch": b, "error": str(e).splitlines()[0][:300]})
         print("physics", out[-1], flush=True)
         save()
 
@@ -184,6 +184,9 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small batches (a CPU smoke run)")
     p.add_argument("--sections", default="physics,camera,demos,mujoco_c")
     p.add_argument("--physics-batches", default="1024,4096,8192")
+    p.add_argument("--physics-tasks", default="stack_blocks",
+                   help="scenes to step (stack_blocks: 6 free boxes; slide_block_to_color_target: 1, as "
+                        "MuJoCo Playground's Panda pick-cube scene)")
     p.add_argument("--camera-batches", default="64,256,1024")
     p.add_argument("--demo-batch", type=int, default=512)
     p.add_argument("--demo-tasks", default="push_buttons,slide_block_to_color_target,stack_blocks")
@@ -206,7 +209,9 @@ def main(argv=None):
     results["scene"] = {"task": task.name, "nbody": world.mj_model.nbody, "ngeom": world.mj_model.ngeom,
                         "nq": world.mj_model.nq}
     if "physics" in sections:
-        physics(world, task, [int(b) for b in args.physics_batches.split(",")], 100, results, save)
+        for name in args.physics_tasks.split(","):
+            pt = get_task(name)
+            physics(pt.world(), pt, [int(b) for b in args.physics_batches.split(",")], 100, results, save)
     if "camera" in sections:
         cameras(world, task, [int(b) for b in args.camera_batches.split(",")], results, save)
     if "mujoco_c" in sections:
@@ -219,7 +224,8 @@ def main(argv=None):
     dem = [r for r in results.get("demos", []) if "demos_per_s" in r]
     summary = {}
     if phys:
-        summary["physics_steps_per_s_max"] = max(r["steps_per_s"] for r in phys)
+        for name in dict.fromkeys(r["task"] for r in phys):
+            summary[f"physics_steps_per_s_max_{name}"] = max(r["steps_per_s"] for r in phys if r["task"] == name)
     if cam:
         summary["camera_frames_per_s_max"] = max(r["frames_per_s"] for r in cam)
     if dem:
