@@ -55,14 +55,25 @@ def batch_size(sim, episodes: int) -> int:
     return max(1, min(sim.batch, episodes))
 
 
+# Compiled demo programs of this process, by (task, sim config, batch): a second generate run
+# with the same settings (the tests, a notebook) reuses them instead of tracing and compiling
+# again. Keys are frozen configs, so a changed setting can never hit a stale program.
+_PROGRAMS: dict = {}
+
+
 def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
     """Compiled batched demo functions (keys [b, 2], variations [b]) -> Demo, one a task, for
-    b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig)."""
+    b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig) and kept
+    for the rest of the process."""
+    b = batch_size(sim, episodes)
+    todo = [t for t in dict.fromkeys(tasks) if (t.name, sim, b) not in _PROGRAMS]
     lowered = []
-    for task in tasks:
-        keys, variations = episode_keys(0, task, 0, batch_size(sim, episodes))
+    for task in todo:
+        keys, variations = episode_keys(0, task, 0, b)
         lowered.append(rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations))
-    return compile_all(lowered)
+    for task, fn in zip(todo, compile_all(lowered)):
+        _PROGRAMS[(task.name, sim, b)] = fn
+    return [_PROGRAMS[(t.name, sim, b)] for t in tasks]
 
 
 def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:

@@ -101,6 +101,16 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
     return jax.jit(program)
 
 
+# Compiled sweeps of this process, by (jitted program, argument shapes and shardings): a second
+# sweep of the same tasks and size (the evaluate command after training, in one process)
+# compiles nothing.
+_PROGRAMS: dict = {}
+
+
+def _signature(args) -> tuple:
+    return tuple((x.shape, str(x.dtype), x.sharding) for x in jax.tree.leaves(args))
+
+
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
              full_length: bool = False, mesh=None):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
@@ -127,10 +137,14 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
         pad = lambda a: np.concatenate([a, np.repeat(a[:1], e_pad - e, axis=0)])  # noqa: E731
         args = (params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
-        inputs.append((args, variations))
-        lowered.append(eval_fn(world, task, cfg, video > 0, full_length, mesh).lower(*args))
-    programs = compile_all(lowered)  # every task's sweep compiles side by side
-    for name, fn, (args, variations) in zip(tasks, programs, inputs):
+        key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
+        inputs.append((key, args, variations))
+        if key not in _PROGRAMS and key not in dict(lowered):
+            lowered.append((key, key[0].lower(*args)))
+    # Every task's sweep compiles side by side, once a process.
+    _PROGRAMS.update(zip([k for k, _ in lowered], compile_all([low for _, low in lowered])))
+    for name, (key, args, variations) in zip(tasks, inputs):
+        fn = _PROGRAMS[key]
         t0 = time.time()
         out = fn(*args)
         out = jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), out)

@@ -49,7 +49,8 @@ def test_generate_reports_json_and_writes_dataset(generated, capsys):
 
 
 def test_generate_last_line_is_json(tmp_path, capsys):
-    rc, out, err = _run(capsys, ["generate", "--tasks", "push_buttons", "--episodes", "1", "--out", str(tmp_path / "d")] + TINY)
+    # 2 episodes: the batch of the `generated` runs, so the compiled program is reused.
+    rc, out, err = _run(capsys, ["generate", "--tasks", "push_buttons", "--episodes", "2", "--out", str(tmp_path / "d")] + TINY)
     assert rc == 0
     rep = json.loads(out.strip().splitlines()[-1])
     assert rep["tasks"]["push_buttons"]["expert_success"] == 1.0
@@ -69,6 +70,10 @@ def test_loader_reads_back_bit_for_bit(generated):
 
     cfg = cfgmod.apply_overrides(cfgmod.preset("cpu_tiny"), [TINY[i + 1] for i in range(2, len(TINY), 2)])
     direct = list(generate.demo_shards(get_task("push_buttons"), cfg.sim, 3, seed=4))
+    # The process keeps one compiled program per (task, sim config, batch): 3 and 2 episodes
+    # share batch 2 (sim.batch), so the second call compiles nothing.
+    task = get_task("push_buttons")
+    assert generate.demo_programs([task], cfg.sim, 3)[0] is generate.demo_programs([task], cfg.sim, 2)[0]
     for i, shard in enumerate(direct):
         back = dataset.load_shard(generated[0], "push_buttons", i)
         assert set(back) == set(shard)

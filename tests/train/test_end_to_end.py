@@ -41,10 +41,17 @@ def test_tiny_pipeline_learns_push_buttons(run):
 
 
 def test_evaluate_cli_reads_the_checkpoint(run, capsys):
+    # The pipeline's own sweep (10 episodes, 1 seed): the process already holds its compiled
+    # program, so this costs the rollouts only.
     _, _, base = run
-    rc = eval_main(["--ckpt", str(base / "run"), "--episodes", "1", "--seeds", "1", "--out", str(base / "ev")])
+    rc = eval_main(["--ckpt", str(base / "run"), "--episodes", "10", "--seeds", "1", "--out", str(base / "ev")])
     assert rc == 0
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 1
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 10
+    # Same checkpoint, same episode keys, same program: the restored policy repeats the
+    # pipeline's sweep episode for episode.
+    pipeline = json.loads((base / "run" / "results.json").read_text())["push_buttons"]
+    again = json.loads((base / "ev" / "results.json").read_text())["push_buttons"]
+    assert again["per_seed"] == pipeline["per_seed"] and again["per_variation"] == pipeline["per_variation"]
 
 
 @pytest.mark.parametrize("argv,needle", [
