@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import os
-from typing import Sequence
+from typing import Callable, Hashable, Mapping, Sequence
 
 
 def compile_all(lowered: Sequence, workers: int | None = None) -> list:
@@ -20,3 +20,14 @@ def compile_all(lowered: Sequence, workers: int | None = None) -> list:
     n = min(len(lowered), workers or os.cpu_count() or 1)
     with cf.ThreadPoolExecutor(n) as ex:
         return list(ex.map(lambda low: low.compile(), lowered))
+
+
+def compile_missing(cache: dict, lowerers: Mapping[Hashable, Callable[[], object]]) -> None:
+    """Compile, side by side, the programs whose keys `cache` lacks, and add them to it.
+
+    lowerers: key -> a function returning the lowered program (called only for missing keys).
+    A process-wide cache keyed by everything a program depends on (frozen configs, shapes)
+    lets a second run with the same settings skip tracing and compiling altogether.
+    """
+    todo = {k: lower for k, lower in lowerers.items() if k not in cache}
+    cache.update(zip(todo, compile_all([lower() for lower in todo.values()])))

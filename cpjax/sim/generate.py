@@ -9,13 +9,15 @@ full batch (one compiled program) and trimmed.
 
 from __future__ import annotations
 
+import functools
+
 from typing import Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax._compile import compile_all
+from cpjax._compile import compile_missing
 from cpjax.sim import rollout
 from cpjax.sim.tasks.base import Task
 
@@ -66,13 +68,12 @@ def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
     b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig) and kept
     for the rest of the process."""
     b = batch_size(sim, episodes)
-    todo = [t for t in dict.fromkeys(tasks) if (t.name, sim, b) not in _PROGRAMS]
-    lowered = []
-    for task in todo:
+
+    def lower(task):
         keys, variations = episode_keys(0, task, 0, b)
-        lowered.append(rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations))
-    for task, fn in zip(todo, compile_all(lowered)):
-        _PROGRAMS[(task.name, sim, b)] = fn
+        return rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations)
+
+    compile_missing(_PROGRAMS, {(t.name, sim, b): functools.partial(lower, t) for t in tasks})
     return [_PROGRAMS[(t.name, sim, b)] for t in tasks]
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from cpjax._compile import compile_all
+from cpjax._compile import compile_missing
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
@@ -127,7 +127,7 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
     params = jax.tree.map(lambda x: global_array(local_value(x), rep), params)
     e = episodes * seeds
     e_pad = -(-e // mesh.size) * mesh.size  # whole slices per device; the padding repeats episode 0
-    results, videos, inputs, lowered = {}, {}, [], []
+    results, videos, inputs, lowerers = {}, {}, [], {}
     for ti, name in enumerate(tasks):
         task = get_task(name)
         world = task.world(cfg.sim.scene)
@@ -139,10 +139,8 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         args = (params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
         inputs.append((key, args, variations))
-        if key not in _PROGRAMS and key not in dict(lowered):
-            lowered.append((key, key[0].lower(*args)))
-    # Every task's sweep compiles side by side, once a process.
-    _PROGRAMS.update(zip([k for k, _ in lowered], compile_all([low for _, low in lowered])))
+        lowerers[key] = functools.partial(key[0].lower, *args)
+    compile_missing(_PROGRAMS, lowerers)  # every task's sweep compiles side by side, once a process
     for name, (key, args, variations) in zip(tasks, inputs):
         fn = _PROGRAMS[key]
         t0 = time.time()

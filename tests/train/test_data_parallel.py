@@ -18,6 +18,8 @@ DEVICES = r"""
 import dataclasses, json, sys
 sys.path.insert(0, sys.argv[1])
 import jax, numpy as np
+from cpjax._cache import enable_compile_cache
+enable_compile_cache()  # as the tests' own process: a second run starts from the cache
 import test_train as t
 from cpjax.train import data, evaluate
 from cpjax.train.step import init_state, make_mesh, make_train_step, replicate
