@@ -48,6 +48,7 @@ class TrainConfig:
     seed: int = 0
     aug_translation: float = 0.125  # metres an axis (RVT-2)
     aug_yaw: float = 45.0  # degrees (RVT-2)
+    fold_yaw: bool = True  # fold augmented yaws by each task's symmetry (Task.yaw_symmetry)
     stage2_noise: float = 0.05  # cube units of uniform noise on stage 2's centre while training (RVT-2)
     log_every: int = 10
     ckpt_every: int = 100

@@ -9,6 +9,11 @@ and the shift is drawn so the augmented target stays inside the scene bounds (RV
 until it does; here the draw is uniform over the allowed interval, with no loop). Points the
 transform pushes out of the bounds become invalid.
 
+`fold_yaw` then brings an augmented orientation back into the range a task's expert uses when
+the task is symmetric under part of a turn (a half turn for a pusher, a quarter for a square
+block): without it the same augmented scene is labelled with yaws 90 or 180 degrees apart,
+depending on the draw.
+
 Everything is in WORLD metres, before `normalise`. Augment before cropping (fuse with
 bounds=None) so points the transform brings into the bounds are kept, as RVT-2 augments the
 full cloud. Apply `transform` to anything else that must move with the scene, e.g. the wrist
@@ -54,6 +59,20 @@ def yaw_shift_transform(yaw: jax.Array, shift: jax.Array, pivot: jax.Array) -> j
     r = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], jnp.float32)
     t = pivot - r @ pivot + shift
     return jnp.eye(4, dtype=jnp.float32).at[:3, :3].set(r).at[:3, 3].set(t)
+
+
+def fold_yaw(quat: jax.Array, period: jax.Array) -> jax.Array:
+    """The orientation turned about the world z by the multiple of `period` that brings its
+    extrinsic-xyz yaw into [-period / 2, period / 2). quat: [4] (w, x, y, z); period: radians
+    (2 pi leaves every yaw as it is, up to the sign of the quaternion). Returns [4], w >= 0.
+
+    Turning by k periods about the world z adds k periods to the yaw and keeps the other two
+    angles (R = Rz(c) Ry(b) Rx(a)), so only the z bin changes.
+    """
+    yaw = geo.quat_to_euler_xyz(quat)[2]
+    turn = -jnp.floor((yaw + period / 2) / period) * period
+    q = geo.normalize(geo.quat_mul(geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), turn), quat))
+    return q * jnp.where(q[0] < 0, -1.0, 1.0)
 
 
 def augment(key: jax.Array, points: jax.Array, action_translation: jax.Array, action_quat: jax.Array,

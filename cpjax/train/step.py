@@ -22,10 +22,11 @@ from cpjax import geometry as geo
 from cpjax import optim
 from cpjax.losses import ActionLogits, ActionTargets, action_loss, soft_cross_entropy
 from cpjax.nets import layers, policy
-from cpjax.render.augment import augment as augment_cloud
+from cpjax.render.augment import augment as augment_cloud, fold_yaw
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
+from cpjax.sim.tasks import get_task
 from cpjax.train import data
 from cpjax.train.distributed import global_array
 
@@ -73,6 +74,11 @@ class Prepared(NamedTuple):
     collision: jax.Array  # int32 [B]
 
 
+def yaw_periods(tasks: tuple[str, ...]) -> jax.Array:
+    """[T] radians: the yaw period of each task's expert (2 pi / its `yaw_symmetry`)."""
+    return jnp.asarray([2.0 * math.pi / get_task(n).yaw_symmetry for n in tasks], jnp.float32)
+
+
 def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Prepared:
     """Fuse, augment (train), crop, render stage 1 and (about the noisy true point) stage 2.
     One sample (vmap this)."""
@@ -85,6 +91,8 @@ def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Pre
                              max_yaw=math.radians(t.aug_yaw))
         cloud = cl.Cloud(aug.points, cloud.rgb, aug.valid)
         trans, quat = aug.translation, aug.quat
+        if t.fold_yaw:
+            quat = fold_yaw(quat, yaw_periods(t.task_list)[s.task])
     cloud = cl.to_cube(cl.crop(cloud))
     point = cl.normalise(trans)
     cams1 = camlib.static_cameras(net.image_size)
@@ -155,4 +163,4 @@ def replicate(tree, mesh):
 
 
 __all__ = ["Prepared", "TrainState", "batch_sharding", "init_state", "loss_fn", "make_mesh", "make_optimizer",
-           "make_train_step", "prepare_one", "replicate", "schedule"]
+           "make_train_step", "prepare_one", "replicate", "schedule", "yaw_periods"]

@@ -121,3 +121,47 @@ def test_euler_bins_round_trip():
     assert list(np.asarray(bins)) == [0, 0, 36, 36, 37, 0]
     back = geo.euler_bins_to_quat(geo.quat_to_euler_bins(q))
     assert float(jnp.max(geo.quat_angle(back, q))) <= math.radians(7.5) + 1e-4
+
+
+def _top_down(yaw):
+    """A gripper pointing down, turned by `yaw` about the world z (sim.tasks.base's rule)."""
+    return geo.euler_xyz_to_quat(jnp.array([math.pi, 0.0, yaw]))
+
+
+def test_fold_yaw_gives_one_label_per_augmented_scene():
+    """slide_block's expert pushes along a direction d with the yaw folded into [-90, 90). A yaw
+    augmentation a turns the scene to direction d + a; scenes drawn at d and augmented by a
+    must share one label however (d, a) splits it, which folding the augmented label by the
+    half-turn period gives, and composing alone does not."""
+    rng = np.random.default_rng(0)
+    fold = jax.jit(jax.vmap(rd.fold_yaw, (0, None)))
+    d = rng.uniform(-math.pi, math.pi, 256).astype(np.float32)
+    a = rng.uniform(-math.pi / 4, math.pi / 4, 256).astype(np.float32)
+    half = lambda x: np.mod(x + math.pi / 2, math.pi) - math.pi / 2  # noqa: E731 (the expert's fold)
+    q_aug = jnp.stack([geo.quat_mul(geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), ai), _top_down(half(di)))
+                       for di, ai in zip(d, a)])
+    want = geo.quat_to_euler_bins(jnp.stack([_top_down(half(x)) for x in d + a]))
+    composed = geo.quat_to_euler_bins(q_aug)
+    folded = geo.quat_to_euler_bins(fold(q_aug, math.pi))
+    np.testing.assert_array_equal(folded, want)
+    # Without the fold, about a quarter of the draws (|d + a| past 90 degrees) are labelled a
+    # half turn (36 bins) away from the label of the same scene drawn unaugmented.
+    off = np.asarray(composed[:, 2] != want[:, 2])
+    assert 0.1 < off.mean() < 0.4
+    np.testing.assert_array_equal(np.mod(composed[off, 2] - want[off, 2], 72), 36)
+    np.testing.assert_array_equal(composed[:, :2], want[:, :2])
+
+
+def test_fold_yaw_range_and_identity():
+    """Folded yaws lie in [-period / 2, period / 2); a full turn changes no bin; the x and y
+    angles of a tilted orientation are kept."""
+    rng = np.random.default_rng(1)
+    euler = np.stack([rng.uniform(-3.0, 3.0, 64), rng.uniform(-1.4, 1.4, 64), rng.uniform(-3.1, 3.1, 64)], -1)
+    q = jax.vmap(geo.euler_xyz_to_quat)(jnp.asarray(euler, jnp.float32))
+    for period in (math.pi / 2, math.pi):
+        e = np.asarray(jax.vmap(geo.quat_to_euler_xyz)(jax.vmap(rd.fold_yaw, (0, None))(q, period)))
+        assert np.all((e[:, 2] >= -period / 2 - 1e-5) & (e[:, 2] < period / 2 + 1e-5))
+        np.testing.assert_allclose(e[:, :2], euler[:, :2], atol=1e-4)
+        np.testing.assert_allclose(np.mod(e[:, 2] - euler[:, 2] + 1e-3, period), 1e-3, atol=2e-4)
+    np.testing.assert_array_equal(geo.quat_to_euler_bins(jax.vmap(rd.fold_yaw, (0, None))(q, 2 * math.pi)),
+                                  geo.quat_to_euler_bins(q))

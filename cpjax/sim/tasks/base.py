@@ -62,6 +62,11 @@ class Task:
     max_keyframes: int = 0
     graspable: tuple[str, ...] = ()
     template: str = ""
+    # n-fold symmetry of every keyframe's top-down yaw: turning any of the expert's keyposes by
+    # 2 pi / n about the world z leaves the action's effect unchanged, and the expert folds its
+    # yaws into [-pi / n, pi / n). The training step folds yaw-augmented labels back into that
+    # range, so one scene never gets two labels (see render.augment.fold_yaw). 1: no symmetry.
+    yaw_symmetry: int = 1
 
     def objects_xml(self) -> str:
         raise NotImplementedError

@@ -47,6 +47,7 @@ class PushButtons(base.Task):
     n_variations = 50
     max_keyframes = 2 * N_BUTTONS
     template = "push the {c1} button[, then the {c2} button[, then the {c3} button]]"
+    yaw_symmetry = 4  # square caps pressed with closed fingers; every yaw 0
 
     def objects_xml(self) -> str:
         out = []

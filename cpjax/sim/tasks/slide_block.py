@@ -44,6 +44,7 @@ class SlideBlockToColorTarget(base.Task):
     n_variations = len(TARGETS)
     max_keyframes = 7
     template = "slide the block to {colour} target"
+    yaw_symmetry = 2  # the closed gripper pushes alike under a half turn; the expert folds to [-90, 90)
 
     def objects_xml(self) -> str:
         block = (f'<body name="block" pos="0 0 {scene.TABLE_Z + HALF}"><joint type="free" damping="{BLOCK_DAMPING}"/>'

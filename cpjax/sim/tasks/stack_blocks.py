@@ -38,6 +38,7 @@ class StackBlocks(base.Task):
     max_keyframes = 4 * N_TARGET
     graspable = tuple(f"block{i}" for i in range(N_TARGET + N_DISTRACT))
     template = "stack {n} {colour} blocks"
+    yaw_symmetry = 4  # square blocks: grasp yaws folded to [-45, 45) (base.grasp_yaw); place yaw 0
 
     def objects_xml(self) -> str:
         blocks = "\n".join(
