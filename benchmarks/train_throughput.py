@@ -97,7 +97,7 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
         task=np.zeros(n, np.int32))
 
 
-def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
+def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True) -> dict:
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch=batch, warmup=1))
     mesh = steplib.make_mesh()
     state = steplib.replicate(steplib.init_state(cfg), mesh)
@@ -114,6 +114,10 @@ def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
         jax.block_until_ready(state)
         ts.append(time.perf_counter() - t)
     t_step = statistics.median(ts)
+    head = {"batch": batch, "step_s": t_step, "samples_per_second": batch / t_step, "compile_s": compile_s,
+            "final_loss": float(m["total"])}
+    if not parts:
+        return head
 
     # Parts, jitted apart (their sum exceeds the fused step a little).
     idx = jnp.arange(batch) % samples.rgb.shape[0]
@@ -138,8 +142,7 @@ def bench_train(cfg, batch: int, iters: int, samples, index) -> dict:
         "forward_backward_s": timed(grad_fn, state.params, batch_s, prep, reps=iters)[1],
         "optimizer_s": timed(opt_fn, grads, state.opt_state, state.params, reps=iters)[1],
     }
-    return {"batch": batch, "step_s": t_step, "samples_per_second": batch / t_step, "compile_s": compile_s,
-            "xla_forward_flops_per_sample": xla_flops, **parts, "final_loss": float(m["total"])}
+    return {**head, "xla_forward_flops_per_sample": xla_flops, **parts}
 
 
 def bench_infer(cfg, batch: int, iters: int, samples) -> dict:
@@ -163,6 +166,7 @@ def main(argv=None):
     ap.add_argument("--infer-batches", default="1,512")
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--no-parts", action="store_true", help="time the whole step only, not its parts apart")
     args = ap.parse_args(argv)
     cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
     dev = jax.devices()[0]
@@ -184,7 +188,7 @@ def main(argv=None):
 
     res["train"] = []
     for b in [int(x) for x in args.batches.split(",") if x]:
-        r = bench_train(cfg, b, args.iters, samples, index)
+        r = bench_train(cfg, b, args.iters, samples, index, parts=not args.no_parts)
         r["model_flops_per_second"] = 3 * flops["total"] * r["samples_per_second"]
         r["mfu"] = r["model_flops_per_second"] / peak if peak else None
         res["train"].append(r)

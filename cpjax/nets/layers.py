@@ -118,16 +118,35 @@ def init_attention(key: jax.Array, d: int, heads: int, head_dim: int) -> Attenti
     return Attention(init_linear(k1, d, 3 * heads * head_dim), init_linear(k2, heads * head_dim, d))
 
 
-def attention(p: Attention, x: jax.Array, heads: int, mask: jax.Array | None = None) -> jax.Array:
+def attention_impl(choice: str, dtype, head_dim: int) -> str:
+    """The `jax.nn.dot_product_attention` implementation for `choice` ("xla", "cudnn" or
+    "auto"): "auto" takes cuDNN's fused (flash) attention where it applies, on a GPU in
+    bf16 or fp16 with a head size a multiple of 8 up to 128, and XLA's otherwise (the CPU,
+    float32). XLA's materialises every [T, T] score matrix in float32 in device memory."""
+    if choice not in ("auto", "xla", "cudnn"):
+        raise ValueError(f"attention implementation must be auto, xla or cudnn, got {choice!r}")
+    if choice != "auto":
+        return choice
+    fits = jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and head_dim % 8 == 0 and head_dim <= 128
+    return "cudnn" if fits and jax.default_backend() == "gpu" else "xla"
+
+
+def attention(p: Attention, x: jax.Array, heads: int, mask: jax.Array | None = None,
+              kv_len: jax.Array | None = None, impl: str = "xla") -> jax.Array:
     """Multi-head self-attention, [B, T, D] -> [B, T, D].
 
-    mask: optional bool [B, T] of keys that may be attended to (padding is False).
+    mask: optional bool [B, T] of keys that may be attended to (padding is False; XLA only).
+    kv_len: optional int32 [B]: only the first kv_len[b] keys may be attended to (padding at
+    the end; both implementations). impl: "xla", "cudnn" or "auto" (see `attention_impl`).
     """
     b, t, _ = x.shape
     qkv = linear(p.qkv, x).reshape(b, t, 3, heads, -1)  # [B, T, 3, N, H]
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    impl = attention_impl(impl, x.dtype, q.shape[-1])
+    if mask is not None and impl == "cudnn":
+        raise ValueError("cuDNN attention takes padding as kv_len (a prefix of valid keys), not a mask")
     m = None if mask is None else mask[:, None, None, :]  # [B, 1, 1, T], broadcast over heads, queries
-    y = jax.nn.dot_product_attention(q, k, v, mask=m)  # [B, T, N, H]
+    y = jax.nn.dot_product_attention(q, k, v, mask=m, key_value_seq_lengths=kv_len, implementation=impl)
     return linear(p.out, y.reshape(b, t, -1))
 
 
@@ -142,13 +161,14 @@ def init_blocks(key: jax.Array, n: int, d: int, heads: int, head_dim: int, mlp_r
     return jax.vmap(one)(jax.random.split(key, n))
 
 
-def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, remat: bool = False) -> jax.Array:
+def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, remat: bool = False,
+           kv_len: jax.Array | None = None, impl: str = "xla") -> jax.Array:
     """Apply stacked blocks in sequence with `lax.scan` (compile time flat in depth).
-    [B, T, D] -> [B, T, D]. remat: recompute each block's activations in the backward pass
-    (only the block inputs are stored)."""
+    [B, T, D] -> [B, T, D]. mask, kv_len, impl: as `attention`'s. remat: recompute each
+    block's activations in the backward pass (only the block inputs are stored)."""
 
     def body(x, bp):
-        x = x + attention(bp.attn, layer_norm(bp.norm1, x), heads, mask)
+        x = x + attention(bp.attn, layer_norm(bp.norm1, x), heads, mask, kv_len, impl)
         x = x + mlp(bp.mlp, layer_norm(bp.norm2, x))
         return x, None
 

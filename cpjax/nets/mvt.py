@@ -50,6 +50,8 @@ class NetConfig:
     # instead of storing their activations: at the paper's sizes the stored activations are
     # about 2 GB a sample without it (XLA's count on the CPU, batch 4) and 0.7 with blocks alone.
     remat: bool = True
+    # Attention: "auto" (cuDNN's fused attention on a GPU in bf16, else XLA's), "xla", "cudnn".
+    attention: str = "auto"
 
     @property
     def tokens(self) -> int:
@@ -124,7 +126,8 @@ def _stem(p: MVTParams, x: jax.Array, patch: int) -> jax.Array:
 def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lang_mask: jax.Array,
         cfg: NetConfig) -> MVTOut:
     """One stage. views [B, V, S, S, 10], proprio [B, 4], lang [B, L, D] token features with
-    lang_mask [B, L] (False on padding). Computes in cfg.dtype; outputs float32 heatmaps."""
+    lang_mask [B, L] (False on padding, which must come after every valid token, as
+    `text.tokenize` pads). Computes in cfg.dtype; outputs float32 heatmaps."""
     b, v, s, _, ch = views.shape
     if (s, ch) != (cfg.image_size, VIEW_CHANNELS):
         raise ValueError(f"views must be [B, V, {cfg.image_size}, {cfg.image_size}, {VIEW_CHANNELS}], got {views.shape}")
@@ -139,12 +142,16 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
     with jax.named_scope("within_view"):
-        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat).reshape(b, v * g * g, -1)
+        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat,
+                          impl=cfg.attention).reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
-        n_lang = lang.shape[1]
-        xl = jnp.concatenate([layers.linear(p.lang, lang.astype(dt)), x], axis=1)  # [B, L + V*N, D]
-        mask = jnp.concatenate([lang_mask, jnp.ones((b, v * g * g), bool)], axis=1)
-        x = layers.blocks(p.joint_blocks, xl, cfg.heads, mask, remat=cfg.remat)[:, n_lang:]
+        # Views first, then language: the language padding is then a suffix of the sequence,
+        # which both attention implementations take as a key length (attention has no
+        # notion of order, so this is the same function as language first).
+        n_view = v * g * g
+        xl = jnp.concatenate([x, layers.linear(p.lang, lang.astype(dt))], axis=1)  # [B, V*N + L, D]
+        kv_len = n_view + jnp.sum(lang_mask, axis=-1, dtype=jnp.int32)
+        x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=cfg.remat, kv_len=kv_len, impl=cfg.attention)[:, :n_view]
         x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
     with jax.named_scope("upsample"):
         low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]

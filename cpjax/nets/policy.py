@@ -76,7 +76,7 @@ def stage2_views(cloud: cl.Cloud, centre: jax.Array, cfg: NetConfig):
 
 def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetConfig) -> jax.Array:
     """Instruction token features [B, L, D]."""
-    return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype)
+    return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype, cfg.attention)
 
 
 class TrainOut(NamedTuple):

@@ -81,9 +81,13 @@ def init_text(key: jax.Array, vocab: int, length: int, width: int, depth: int, h
     )
 
 
-def encode_text(p: TextParams, ids: jax.Array, mask: jax.Array, heads: int, dtype=jnp.float32) -> jax.Array:
-    """Token features [B, L, D] of token ids [B, L] (padding masked out of the attention)."""
-    mask = mask | (jnp.arange(ids.shape[-1]) == 0)  # an empty instruction still attends somewhere
+def encode_text(p: TextParams, ids: jax.Array, mask: jax.Array, heads: int, dtype=jnp.float32,
+                impl: str = "xla") -> jax.Array:
+    """Token features [B, L, D] of token ids [B, L] (padding, after the valid tokens, masked out
+    of the attention). impl: the attention implementation (`layers.attention_impl`)."""
+    # Valid tokens come first (`tokenize` pads at the end); an empty instruction still attends
+    # to its first token.
+    kv_len = jnp.maximum(jnp.sum(mask, axis=-1, dtype=jnp.int32), 1)
     x = (p.embed[ids] + p.pos[None]).astype(dtype)
-    x = layers.blocks(layers.cast(p.blocks, dtype), x, heads, mask)
+    x = layers.blocks(layers.cast(p.blocks, dtype), x, heads, kv_len=kv_len, impl=impl)
     return layers.layer_norm(p.norm, x)

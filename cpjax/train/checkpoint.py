@@ -21,8 +21,9 @@ from cpjax.nets import text
 
 SCHEMA = 1
 # Fields that may differ between a checkpoint and the run that resumes it (net.remat changes
-# only what the backward pass stores, not the function or the parameters).
-RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat")
+# only what the backward pass stores, net.attention only how attention is computed; neither
+# the function nor the parameters).
+RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat", "net.attention")
 
 
 class CheckpointError(ValueError):

@@ -113,6 +113,11 @@ def test_mvt_heads_and_policy_shapes():
     assert out.heat1.shape == out.heat2.shape == (2, 3, 16, 16)
     with pytest.raises(ValueError, match="views must be"):
         mvt.mvt(params.stage1, views[:, :, :8, :8], proprio, lang, mask, CFG)
+    # The joint layers see the language padding (a suffix of the sequence) as absent: changing
+    # a padded position's features changes no heatmap.
+    lang2 = lang.at[:, -1].set(50.0)
+    o2 = mvt.mvt(params.stage1, views, proprio, lang2, mask, CFG)
+    np.testing.assert_allclose(o2.heatmap, o.heatmap, atol=1e-5)
 
 
 def test_remat_changes_memory_not_gradients():
@@ -203,3 +208,18 @@ def test_heatmap_peak_follows_a_planted_target_and_overfits(bf16):
     peak = np.stack(np.unravel_index(np.argmax(h.reshape(2, 3, -1), -1), (16, 16))[::-1], -1)
     np.testing.assert_array_less(np.abs(peak - uv), 1.5)
     assert loss - entropy < (0.1 if bf16 else 0.05), (loss, entropy)
+
+
+def test_attention_key_length_equals_the_mask_and_auto_picks_xla_on_the_cpu():
+    """kv_len (padding as a suffix, which cuDNN's fused attention takes) gives the same output
+    as the equivalent mask; "auto" falls back to XLA's attention off the GPU and in float32."""
+    p = layers.init_attention(KEY, 16, 2, 8)
+    x = jax.random.normal(KEY, (3, 6, 16))
+    kv_len = jnp.array([6, 4, 1], jnp.int32)
+    mask = jnp.arange(6)[None] < kv_len[:, None]
+    np.testing.assert_allclose(layers.attention(p, x, 2, kv_len=kv_len, impl="auto"), layers.attention(p, x, 2, mask),
+                               atol=1e-6)
+    assert layers.attention_impl("auto", jnp.float32, 64) == "xla"
+    assert layers.attention_impl("auto", jnp.bfloat16, 64) == ("cudnn" if jax.default_backend() == "gpu" else "xla")
+    with pytest.raises(ValueError, match="attention implementation"):
+        layers.attention_impl("flash", jnp.bfloat16, 64)
