@@ -97,7 +97,43 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
         task=np.zeros(n, np.int32))
 
 
-def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True) -> dict:
+def kernel_table(trace_dir: Path, top: int = 40) -> list[dict]:
+    """Device time by kernel name, summed over a `jax.profiler` trace's perfetto JSON: the
+    kernels of the GPU streams (events with a duration on a thread whose name says stream),
+    largest first."""
+    import gzip
+
+    files = sorted(trace_dir.rglob("*.trace.json.gz"))
+    if not files:
+        return []
+    ev = json.loads(gzip.decompress(files[-1].read_bytes()))
+    ev = ev["traceEvents"] if isinstance(ev, dict) else ev
+    names = {(e.get("pid"), e.get("tid")): e.get("args", {}).get("name", "") for e in ev
+             if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    total: dict[str, float] = {}
+    for e in ev:
+        if e.get("ph") == "X" and "stream" in names.get((e.get("pid"), e.get("tid")), "").lower():
+            total[e["name"]] = total.get(e["name"], 0.0) + float(e.get("dur", 0.0))
+    if not total:  # an unfamiliar trace layout: say which threads it has
+        return [{"kernel": f"(no stream threads; threads: {sorted(set(names.values()))[:30]})", "us": 0.0}]
+    rows = sorted(total.items(), key=lambda kv: -kv[1])
+    return [{"kernel": k[:160], "us": round(v, 1)} for k, v in rows[:top]] + [
+        {"kernel": "(all kernels)", "us": round(sum(total.values()), 1)}]
+
+
+def profile_steps(step, state, samples, index, steps: int = 3):
+    """(state, kernel time table) of `steps` more calls of a compiled train step, traced."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+            for _ in range(steps):
+                state, _ = step(state, samples, index)
+            jax.block_until_ready(state)
+        return state, kernel_table(Path(tmp))
+
+
+def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True, profile: bool = False) -> dict:
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch=batch, warmup=1))
     mesh = steplib.make_mesh()
     state = steplib.replicate(steplib.init_state(cfg), mesh)
@@ -116,6 +152,11 @@ def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True)
     t_step = statistics.median(ts)
     head = {"batch": batch, "step_s": t_step, "samples_per_second": batch / t_step, "compile_s": compile_s,
             "final_loss": float(m["total"])}
+    if profile:
+        try:
+            state, head["profile_3_steps"] = profile_steps(step, state, samples, index)
+        except Exception as e:  # noqa: BLE001  the profiler is optional (CUPTI may be missing)
+            head["profile_error"] = f"{type(e).__name__}: {e}"[:300]
     if not parts:
         return head
 
@@ -167,6 +208,8 @@ def main(argv=None):
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--out", default=None)
     ap.add_argument("--no-parts", action="store_true", help="time the whole step only, not its parts apart")
+    ap.add_argument("--profile", type=int, default=0, metavar="BATCH",
+                    help="at this one of --batches, also trace 3 steps and write device time by kernel")
     args = ap.parse_args(argv)
     cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
     dev = jax.devices()[0]
@@ -188,7 +231,7 @@ def main(argv=None):
 
     res["train"] = []
     for b in [int(x) for x in args.batches.split(",") if x]:
-        r = bench_train(cfg, b, args.iters, samples, index, parts=not args.no_parts)
+        r = bench_train(cfg, b, args.iters, samples, index, parts=not args.no_parts, profile=b == args.profile)
         r["model_flops_per_second"] = 3 * flops["total"] * r["samples_per_second"]
         r["mfu"] = r["model_flops_per_second"] / peak if peak else None
         res["train"].append(r)
