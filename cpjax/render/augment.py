@@ -70,8 +70,12 @@ def fold_yaw(quat: jax.Array, period: jax.Array) -> jax.Array:
     angles (R = Rz(c) Ry(b) Rx(a)), so only the z bin changes.
     """
     yaw = geo.quat_to_euler_xyz(quat)[2]
-    turn = -jnp.floor((yaw + period / 2) / period) * period
-    q = geo.normalize(geo.quat_mul(geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), turn), quat))
+    return _turned(quat, -jnp.floor((yaw + period / 2) / period) * period)
+
+
+def _turned(quat: jax.Array, yaw: jax.Array) -> jax.Array:
+    """[4] unit quaternion `quat` turned by `yaw` about the world z (composed on the left), w >= 0."""
+    q = geo.normalize(geo.quat_mul(geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), yaw), quat))
     return q * jnp.where(q[0] < 0, -1.0, 1.0)
 
 
@@ -123,8 +127,6 @@ def _augment(key, points, action_translation, action_quat, valid, bounds, max_sh
     tf = yaw_shift_transform(yaw, shift, t)
     new_points = geo.transform_points(tf, jnp.asarray(points, jnp.float32))
     new_valid = valid & cl.in_bounds(new_points, bounds)
-    q_yaw = geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), yaw)
-    quat = geo.normalize(geo.quat_mul(q_yaw, jnp.asarray(action_quat, jnp.float32)))
-    quat = quat * jnp.where(quat[0] < 0, -1.0, 1.0)
+    quat = _turned(jnp.asarray(action_quat, jnp.float32), yaw)
     return Augmented(jnp.where(new_valid[:, None], new_points, 0.0), new_valid, t + shift, quat,
                      geo.quat_to_euler_bins(quat, num_bins), tf)
