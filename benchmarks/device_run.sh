@@ -29,7 +29,7 @@ for job in "$@"; do
     train) timeout 400 python3 benchmarks/train_throughput.py --out "$OUT/train.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/train.log" ;;
     attention) for a in xla auto; do  # XLA's attention against cuDNN's fused one, paper sizes, one run
                  timeout "${ATTN_TIMEOUT:-170}" python3 benchmarks/train_throughput.py --out "$OUT/attn_$a.json" --batches 64 \
-                   --infer-batches 512 --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" --set net.attention=$a 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
+                   --infer-batches "${ATTN_INFER-512}" --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" --set net.attention=$a 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
                done ;;
     eval) timeout 300 python3 benchmarks/eval_throughput.py --out "$OUT/eval.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/eval.log" ;;
     tasks) timeout "${TASKS_TIMEOUT:-590}" python3 -m cpjax.sim generate --tasks all --episodes 100 --config gpu_small \
