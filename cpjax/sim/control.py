@@ -218,12 +218,22 @@ def _along(vias: jax.Array, s: jax.Array) -> jax.Array:
 # --- physics -----------------------------------------------------------------------------------
 
 
+# mjx.forward under its own jit: JAX traces a jitted function once for given argument types,
+# so a program that calls it from both the reset and the physics step (every demo and
+# evaluation program) traces MJX's forward dynamics once instead of twice.
+forward = jax.jit(mjx.forward)
+
+
 def physics_step(m: mjx.Model, d: mjx.Data, rb: Robot) -> mjx.Data:
-    """One mjx.step with the grasp welds' data taken from d.userdata."""
+    """One mjx.step (`forward`, then the integrator) with the grasp welds' data taken from
+    d.userdata."""
     if len(rb.weld_ids):
         eq = m.eq_data.at[rb.weld_ids].set(d.userdata.reshape(len(rb.weld_ids), EQ_SIZE))
         m = m.replace(eq_data=eq)
-    return mjx.step(m, d)
+    integrate = {mjx.IntegratorType.IMPLICITFAST: mjx.implicit, mjx.IntegratorType.EULER: mjx.euler}
+    if m.opt.integrator not in integrate:  # RK4 calls forward at every stage itself
+        return mjx.step(m, d)
+    return integrate[m.opt.integrator](m, forward(m, d))
 
 
 def _smooth(s: jax.Array) -> jax.Array:

@@ -77,7 +77,7 @@ def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Ar
     d = mjx.make_data(world.mjx_model, impl="jax")
     ctrl = jnp.zeros(world.mj_model.nu).at[:7].set(qpos[world.arm_qadr]).at[7:9].set(qpos[world.finger_qadr])
     d = d.replace(qpos=qpos, ctrl=ctrl)
-    d = mjx.forward(m, d)
+    d = control.forward(m, d)
     return EnvState(d, ep, jnp.int32(0), jnp.bool_(False), jnp.int32(control.OK))
 
 
