@@ -6,6 +6,7 @@
 #   physics: physics steps/s only, of a 1-box and the 6-box scene;
 #   attention: the paper-size train step and batch-512 inference with XLA's and cuDNN's attention;
 #   optim: LAMB at 72M parameters;  render: point-cloud views;  train / eval: policy throughput;
+#   eval18: the evaluation sweep over all 18 tasks (25 episodes x 3 seeds each, untrained policy);
 #   tasks: every registered task's expert, 100 episodes each, in one generate command;
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end (PIPELINE_ARGS: more flags;
 #     PIPELINE_NAME, default run: its folder and logs under $OUT).
@@ -37,6 +38,7 @@ for job in "$@"; do
                  timeout "${ATTN_TIMEOUT:-170}" python3 benchmarks/train_throughput.py --out "$OUT/attn_$a.json" --batches 64 \
                    --infer-batches "${ATTN_INFER-512}" --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" --set net.attention=$a 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
                done ;;
+    eval18) timeout "${EVAL_TIMEOUT:-560}" python3 benchmarks/eval_throughput.py --tasks all --out "$OUT/eval18.json" 2>&1 | grep -v -i warp | tail -22 | tee "$OUT/eval18.log" ;;
     eval) timeout 300 python3 benchmarks/eval_throughput.py --out "$OUT/eval.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/eval.log" ;;
     tasks) timeout "${TASKS_TIMEOUT:-590}" python3 -m cpjax.sim generate --tasks all --episodes 100 --config gpu_small \
            --set sim.batch=100 --out /tmp/demos_all 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -i -e warp -e '^generate \[' | tee "$OUT/tasks.log" ;;

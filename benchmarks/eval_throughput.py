@@ -3,6 +3,7 @@ MJX rollouts), on the tasks that exist.
 
     python benchmarks/eval_throughput.py                                   # gpu_small, 25 x 3 a task
     python benchmarks/eval_throughput.py --ckpt runs/gpu_small            # a trained policy
+    python benchmarks/eval_throughput.py --tasks all                      # every registered task
     python benchmarks/eval_throughput.py --config cpu_tiny --episodes 2 --seeds 1   # CPU smoke
 
 Each task's episodes x seeds run as one jitted batch; all tasks' programs compile side by side
@@ -28,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import jax  # noqa: E402
 
 from cpjax import config as cfgmod  # noqa: E402
+from cpjax._cache import enable_compile_cache  # noqa: E402
 from cpjax.nets import policy  # noqa: E402
 from cpjax.train import evaluate as ev  # noqa: E402
 
@@ -37,11 +39,12 @@ def main(argv=None):
     ap.add_argument("--config", default="gpu_small")
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--ckpt", default=None)
-    ap.add_argument("--tasks", default=cfgmod.CORE_TASKS)
+    ap.add_argument("--tasks", default=cfgmod.CORE_TASKS, help="comma-separated, or all")
     ap.add_argument("--episodes", type=int, default=25)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    enable_compile_cache()  # a carried cache (benchmarks/device_run.sh keepcache) skips XLA's compile
     if args.ckpt:
         from cpjax.train.__main__ import config_from_checkpoint
         from cpjax.train import checkpoint
@@ -52,7 +55,12 @@ def main(argv=None):
     else:
         cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
         params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
-    tasks = tuple(t for t in args.tasks.split(",") if t)
+    if args.tasks == "all":
+        from cpjax.sim.tasks import TASKS
+
+        tasks = tuple(TASKS)
+    else:
+        tasks = tuple(t for t in args.tasks.split(",") if t)
     res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
            "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
            "full_length": not args.ckpt, "tasks": {}}
