@@ -51,7 +51,7 @@ def main(argv=None):
         from cpjax.train.step import init_state
 
         cfg = config_from_checkpoint(Path(args.ckpt))
-        params = checkpoint.restore(args.ckpt, init_state(cfg), cfg).params
+        params = checkpoint.restore(args.ckpt, init_state(cfg), cfg, only="net.").params
     else:
         cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
         params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)

@@ -213,7 +213,9 @@ def _evaluate(args) -> int:
     if episodes < 1 or seeds < 1 or args.video < 0:
         raise BadInput(f"--episodes and --seeds must be >= 1 and --video >= 0, got {episodes}, {seeds}, {args.video}")
     try:
-        state = checkpoint.restore(ckpt, init_state(cfg), cfg)
+        # Only the network's fields matter to evaluation: a checkpoint that predates a training
+        # field (its config lacks it) still evaluates.
+        state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
     except checkpoint.CheckpointError as e:
         raise BadInput(str(e)) from None
     t0 = time.time()

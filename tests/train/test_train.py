@@ -153,6 +153,22 @@ def test_checkpoint_from_another_config_is_refused(compiled, tmp_path):
         checkpoint.restore(tmp_path / "nothing", init_state(cfg), cfg)
 
 
+def test_checkpoint_predating_a_training_field_is_not_resumed_but_evaluates(compiled, tmp_path):
+    """A checkpoint written before a training field existed (its config lacks the field) may
+    not be resumed (training would change under it), but its network still restores for
+    evaluation, which checks the net.* fields only."""
+    cfg, *_ = compiled
+    checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
+    meta_file = tmp_path / "ck" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    del meta["config"]["train.fold_yaw"]
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(checkpoint.CheckpointError, match="train.fold_yaw=None"):
+        checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg)
+    params = checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg, only="net.").params
+    assert _leaves_equal(params, init_state(cfg).params)
+
+
 def test_loop_logs_checkpoints_and_resumes(demos, tmp_path):
     cfg = tiny_config(steps=2)
     res = loop.train(cfg, demos, tmp_path, progress=False)
