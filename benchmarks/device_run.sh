@@ -34,7 +34,7 @@ for job in "$@"; do
     optim) python3 benchmarks/optim.py --out "$OUT/optim.json" 2>&1 | tail -5 ;;
     render) timeout 200 python3 benchmarks/render_throughput.py --out "$OUT/render.json" 2>&1 | tail -20 | tee "$OUT/render.log" ;;
     train) timeout 400 python3 benchmarks/train_throughput.py --out "$OUT/train.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/train.log" ;;
-    attention) for a in xla auto; do  # XLA's attention against cuDNN's fused one, paper sizes, one run
+    attention) for a in ${ATTN_IMPLS:-xla auto}; do  # XLA's attention against cuDNN's fused one, paper sizes, one run
                  timeout "${ATTN_TIMEOUT:-170}" python3 benchmarks/train_throughput.py --out "$OUT/attn_$a.json" --batches 64 \
                    --infer-batches "${ATTN_INFER-512}" --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" --set net.attention=$a 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
                done ;;
