@@ -144,10 +144,11 @@ def test_fold_yaw_gives_one_label_per_augmented_scene():
     composed = geo.quat_to_euler_bins(q_aug)
     folded = geo.quat_to_euler_bins(fold(q_aug, math.pi))
     np.testing.assert_array_equal(folded, want)
-    # Without the fold, about a quarter of the draws (|d + a| past 90 degrees) are labelled a
-    # half turn (36 bins) away from the label of the same scene drawn unaugmented.
+    # Without the fold, the draws whose folded yaw plus a leaves [-90, 90) are labelled a half
+    # turn (36 bins) away from the label of the same scene drawn unaugmented: for the folded
+    # yaw uniform over 180 degrees and a over 90, one draw in 8 (here 29 of 256).
     off = np.asarray(composed[:, 2] != want[:, 2])
-    assert 0.1 < off.mean() < 0.4
+    assert 0.08 < off.mean() < 0.17
     np.testing.assert_array_equal(np.mod(composed[off, 2] - want[off, 2], 72), 36)
     np.testing.assert_array_equal(composed[:, :2], want[:, :2])
 
