@@ -55,12 +55,9 @@ def main(argv=None):
     else:
         cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
         params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
-    if args.tasks == "all":
-        from cpjax.sim.tasks import TASKS
+    from cpjax.sim.__main__ import _tasks  # the generate command's --tasks rule ("all", aliases)
 
-        tasks = tuple(TASKS)
-    else:
-        tasks = tuple(t for t in args.tasks.split(",") if t)
+    tasks = tuple(t.name for t in _tasks(args.tasks))
     res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
            "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
            "full_length": not args.ckpt, "tasks": {}}

@@ -26,6 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from cpjax import geometry as geo  # noqa: E402
+from cpjax.render.augment import yaw_shift_transform  # noqa: E402
 from cpjax.sim.tasks import base, get_task  # noqa: E402
 from cpjax.sim.tasks import slide_block as sb  # noqa: E402
 
@@ -39,13 +41,10 @@ def _first_keyframe(info: sb.Info) -> jax.Array:
 
 
 def _moved(info: sb.Info, yaw, shift, pivot) -> sb.Info:
-    """The episode turned by `yaw` about the vertical through `pivot` and shifted by `shift` (xy)."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    r = jnp.array([[c, -s], [s, c]])
-
-    def move(p):
-        return p.at[..., :2].set((p[..., :2] - pivot[:2]) @ r.T + pivot[:2] + shift)
-
+    """The episode moved by the augmentation's own transform (`yaw_shift_transform`): turned by
+    `yaw` about the vertical through `pivot`, then shifted by `shift` (xy)."""
+    tf = yaw_shift_transform(yaw, jnp.append(shift, 0.0), pivot)
+    move = lambda p: geo.transform_points(tf, p)  # noqa: E731
     return sb.Info(move(info.block), move(info.targets), move(info.goal), info.yaw + yaw)
 
 
