@@ -4,7 +4,8 @@
 # jobs, writing JSON and logs under $OUT.
 #   sim: physics, cameras, demos/s (stack_blocks), MuJoCo C;  demos: demos/s of all 3 tasks;
 #   physics: physics steps/s only, of a 1-box and the 6-box scene;
-#   attention: the paper-size train step and batch-512 inference with XLA's and cuDNN's attention;
+#   attention: the paper-size train step and batch-512 inference, one variant a TRAIN_VARIANTS word (its
+#     overrides comma-joined; default XLA's attention, cuDNN's, cuDNN's without remat) -> train_vN.json;
 #   optim: LAMB at 72M parameters;  render: point-cloud views;  train / eval: policy throughput;
 #   eval18: the evaluation sweep over all 18 tasks (25 episodes x 3 seeds each, untrained policy);
 #   tasks: every registered task's expert, 100 episodes each, in one generate command;
@@ -34,9 +35,11 @@ for job in "$@"; do
     optim) python3 benchmarks/optim.py --out "$OUT/optim.json" 2>&1 | tail -5 ;;
     render) timeout 200 python3 benchmarks/render_throughput.py --out "$OUT/render.json" 2>&1 | tail -20 | tee "$OUT/render.log" ;;
     train) timeout 400 python3 benchmarks/train_throughput.py --out "$OUT/train.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/train.log" ;;
-    attention) for a in ${ATTN_IMPLS:-xla auto}; do  # XLA's attention against cuDNN's fused one, paper sizes, one run
-                 timeout "${ATTN_TIMEOUT:-170}" python3 benchmarks/train_throughput.py --out "$OUT/attn_$a.json" --batches 64 \
-                   --infer-batches "${ATTN_INFER-512}" --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" --set net.attention=$a 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
+    attention) i=0  # train-step variants at the paper's sizes, one run: XLA's attention against cuDNN's, remat or not
+               for v in ${TRAIN_VARIANTS:-net.attention=xla net.attention=auto net.attention=auto,net.remat=false}; do
+                 i=$((i + 1)); sets=""; for s in ${v//,/ }; do sets="$sets --set $s"; done; echo "variant $i: $v"
+                 timeout "${ATTN_TIMEOUT:-170}" python3 benchmarks/train_throughput.py --out "$OUT/train_v$i.json" --batches "${ATTN_BATCHES:-64}" \
+                   --infer-batches "${ATTN_INFER-512}" --iters 5 --no-parts --profile "${ATTN_PROFILE:-64}" $sets 2>&1 | grep -v -i -e warp -e cuda_timer | tail -3
                done ;;
     eval18) timeout "${EVAL_TIMEOUT:-560}" python3 benchmarks/eval_throughput.py --tasks all --out "$OUT/eval18.json" 2>&1 | grep -v -i warp | tail -22 | tee "$OUT/eval18.log" ;;
     eval) timeout 300 python3 benchmarks/eval_throughput.py --out "$OUT/eval.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/eval.log" ;;
@@ -46,7 +49,7 @@ for job in "$@"; do
               timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} 2>"$OUT/$n.err" | tee "$OUT/$n.log";
               rm -rf "$OUT/$n/checkpoint"; tail -c 3000 "$OUT/$n.err" ;;
     keepcache) tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)
-               if [ "$size" -le $((40 << 20)) ]; then split -b 15m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi
+               if [ "$size" -le $((40 << 20)) ]; then split -b 20m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi
                echo "compilation cache: $(ls "$CACHE" | wc -l) entries, $((size >> 20)) MiB compressed" ;;
     *) echo "unknown job $job" ;;
   esac
