@@ -3,7 +3,7 @@
 # (.whl, from ../shared/tools/device-wheels.sh) and EGL libraries (.gl), then run the named
 # jobs, writing JSON and logs under $OUT.
 #   sim: physics, cameras, demos/s (stack_blocks), MuJoCo C;  demos: demos/s of all 3 tasks;
-#   physics: physics steps/s only, of a 1-box and the 6-box scene;
+#   physics: physics steps/s only, of a 1-box and the 6-box scene (with and without its pair cap);
 #   attention: the paper-size train step and batch-512 inference, one variant a TRAIN_VARIANTS word (its
 #     overrides comma-joined; default XLA's attention, cuDNN's, cuDNN's without remat) -> train_vN.json;
 #   optim: LAMB at 72M parameters;  render: point-cloud views;  train / eval: policy throughput;
@@ -11,7 +11,7 @@
 #   tasks: every registered task's expert, 100 episodes each, in one generate command;
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end (PIPELINE_ARGS: more flags;
 #     PIPELINE_NAME, default run: its folder and logs under $OUT).
-#   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 40 MiB);
+#   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
 #     one to two minutes each to compile).
@@ -27,10 +27,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 for job in "$@"; do
   case "$job" in
     sim) timeout "${SIM_TIMEOUT:-540}" python3 benchmarks/sim_throughput.py --out "$OUT/sim.json" --physics-batches 1024,4096 \
-           --physics-tasks "${PHYSICS_TASKS:-stack_blocks}" \
+           --physics-tasks "${PHYSICS_TASKS:-stack_blocks,stack_blocks:all}" \
            --camera-batches 256,1024 --demo-tasks stack_blocks --demo-batch 512 2>&1 | grep -v -i warp | tee "$OUT/sim.log" ;;
     physics) timeout "${PHYSICS_TIMEOUT:-120}" python3 benchmarks/sim_throughput.py --out "$OUT/physics.json" --sections physics \
-           --physics-batches 4096,8192 --physics-tasks slide_block_to_color_target,stack_blocks 2>&1 | grep -v -i warp | tee "$OUT/physics.log" ;;
+           --physics-batches 4096,8192 --physics-tasks slide_block_to_color_target,stack_blocks,stack_blocks:all 2>&1 | grep -v -i warp | tee "$OUT/physics.log" ;;
     demos) python3 benchmarks/sim_throughput.py --out "$OUT/demos.json" --sections demos 2>&1 | grep -v -i warp | tee "$OUT/demos.log" ;;
     optim) python3 benchmarks/optim.py --out "$OUT/optim.json" 2>&1 | tail -5 ;;
     render) timeout 200 python3 benchmarks/render_throughput.py --out "$OUT/render.json" 2>&1 | tail -20 | tee "$OUT/render.log" ;;
@@ -49,7 +49,7 @@ for job in "$@"; do
               timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} 2>"$OUT/$n.err" | tee "$OUT/$n.log";
               rm -rf "$OUT/$n/checkpoint"; tail -c 3000 "$OUT/$n.err" ;;
     keepcache) tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)
-               if [ "$size" -le $((40 << 20)) ]; then split -b 20m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi
+               if [ "$size" -le $((30 << 20)) ]; then split -b 15m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi
                echo "compilation cache: $(ls "$CACHE" | wc -l) entries, $((size >> 20)) MiB compressed" ;;
     *) echo "unknown job $job" ;;
   esac

@@ -30,10 +30,11 @@ import cpjax  # noqa: E402,F401
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from mujoco.mjx._src import collision_driver  # noqa: E402
 
 from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import config as cfgmod  # noqa: E402
-from cpjax.sim import camera, control, generate, rollout  # noqa: E402
+from cpjax.sim import camera, control, generate, rollout, scene  # noqa: E402
 from cpjax.sim.tasks import get_task  # noqa: E402
 
 
@@ -41,8 +42,9 @@ def _batch(tree, b):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), tree)
 
 
-def physics(world, task, batches, n_steps, results, save):
+def physics(world, task, batches, n_steps, results, save, label=None):
     rb = control.robot_of(world.mjx_model)
+    slots = int(collision_driver.make_condim(world.mj_model).shape[0])
     st = jax.jit(lambda k: rollout.reset(world, task, k, jnp.int32(0)))(jax.random.PRNGKey(0))
 
     def roll(d, body_pos):
@@ -59,10 +61,10 @@ def physics(world, task, batches, n_steps, results, save):
         d, bp = _batch(st.d, b), _batch(st.ep.body_pos, b)
         try:
             first, t = timed(fn, d, bp)
-            out.append({"task": task.name, "ngeom": world.mj_model.ngeom, "batch": b, "steps": n_steps, "compile_s": round(first - t, 2), "seconds": t,
+            out.append({"task": label or task.name, "ngeom": world.mj_model.ngeom, "contact_slots": slots, "batch": b, "steps": n_steps, "compile_s": round(first - t, 2), "seconds": t,
                         "steps_per_s": b * n_steps / t})
         except Exception as e:  # noqa: BLE001  (report, keep measuring)
-            out.append({"task": task.name, "batch": b, "error": str(e).splitlines()[0][:300]})
+            out.append({"task": label or task.name, "batch": b, "error": str(e).splitlines()[0][:300]})
         print("physics", out[-1], flush=True)
         save()
 
@@ -186,7 +188,8 @@ def main(argv=None):
     p.add_argument("--physics-batches", default="1024,4096,8192")
     p.add_argument("--physics-tasks", default="stack_blocks",
                    help="scenes to step (stack_blocks: 6 free boxes; slide_block_to_color_target: 1, as "
-                        "MuJoCo Playground's Panda pick-cube scene)")
+                        "MuJoCo Playground's Panda pick-cube scene); NAME:all steps the task's world without "
+                        "its Task.max_geom_pairs cap, every candidate pair collided")
     p.add_argument("--camera-batches", default="64,256,1024")
     p.add_argument("--demo-batch", type=int, default=512)
     p.add_argument("--demo-tasks", default="push_buttons,slide_block_to_color_target,stack_blocks")
@@ -209,9 +212,12 @@ def main(argv=None):
     results["scene"] = {"task": task.name, "nbody": world.mj_model.nbody, "ngeom": world.mj_model.ngeom,
                         "nq": world.mj_model.nq}
     if "physics" in sections:
-        for name in args.physics_tasks.split(","):
+        for spec in args.physics_tasks.split(","):
+            name, _, mode = spec.partition(":")
             pt = get_task(name)
-            physics(pt.world(), pt, [int(b) for b in args.physics_batches.split(",")], 100, results, save)
+            pw = pt.world() if mode != "all" else scene.build_world(pt.objects_xml(), pt.graspable, pt.world().cfg,
+                                                                     pt.textures())
+            physics(pw, pt, [int(b) for b in args.physics_batches.split(",")], 100, results, save, label=spec)
     if "camera" in sections:
         cameras(world, task, [int(b) for b in args.camera_batches.split(",")], results, save)
     if "mujoco_c" in sections:

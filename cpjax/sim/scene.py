@@ -76,11 +76,15 @@ def _camera_mjcf(name: str, eye, target, fovy: float) -> str:
     return f'<camera name="{name}" pos="{_fmt(eye)}" xyaxes="{_fmt(xyaxes)}" fovy="{fovy}"/>'
 
 
-def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_actuators: str = "") -> str:
+def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_actuators: str = "",
+               max_geom_pairs: int = -1) -> str:
     """Full MJCF text of the world with a task's bodies (`task_xml`, a worldbody fragment).
 
     Every name in `graspable` gets an inactive weld to the hand (RLBench-style attachment).
+    max_geom_pairs > 0 caps the pairs MJX collides per geom-type kind (see Task.max_geom_pairs).
     """
+    custom = (f'<custom><numeric name="max_geom_pairs" data="{int(max_geom_pairs)}"/></custom>'
+              if max_geom_pairs > 0 else "")
     cams = "\n".join(_camera_mjcf(n, *STATIC_CAMERAS[n]) for n in CAMERA_NAMES[:3])
     welds = "\n".join(
         f'<weld name="grasp_{b}" body1="hand" body2="{b}" active="false" solref="0.01 1"/>'
@@ -89,6 +93,7 @@ def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_
     return f"""<mujoco model="cpjax_tabletop">
   <compiler angle="radian" autolimits="true"/>
   <size nuserdata="{mujoco.mjNEQDATA * len(graspable)}"/>
+  {custom}
   <option timestep="{cfg.timestep}" integrator="implicitfast" iterations="{cfg.solver_iterations}"
           ls_iterations="{cfg.ls_iterations}" cone="pyramidal">
     <flag eulerdamp="disable"/>
@@ -176,9 +181,10 @@ def build_world(
     cfg: SceneConfig = SceneConfig(),
     textures: dict[str, int] | None = None,
     extra_actuators: str = "",
+    max_geom_pairs: int = -1,
 ) -> World:
     """Compile the world with a task's bodies; `textures` maps geom names to texture ids."""
-    xml = scene_mjcf(task_xml, graspable, cfg, extra_actuators)
+    xml = scene_mjcf(task_xml, graspable, cfg, extra_actuators, max_geom_pairs)
     m = mujoco.MjModel.from_xml_string(xml)
     name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
     jnt = [name(mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(robot.N_ARM)]

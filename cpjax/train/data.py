@@ -50,9 +50,13 @@ class TaskIndex(NamedTuple):
 
 
 def demo_key(tasks: tuple[str, ...], episodes: int, seed: int, sim) -> str:
-    """A short hash naming the demos of this (tasks, count, seed, simulator config)."""
-    blob = json.dumps({"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)},
-                      sort_keys=True)
+    """A short hash naming the demos of this (tasks, count, seed, simulator config), and of each
+    task's compiled scene (its MJCF text), so a change to a task's world makes new demos."""
+    from cpjax.sim.tasks import get_task
+
+    worlds = [hashlib.sha256(get_task(t).world(sim.scene).xml.encode()).hexdigest()[:12] for t in tasks]
+    blob = json.dumps({"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim),
+                       "worlds": worlds}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

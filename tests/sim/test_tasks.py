@@ -10,6 +10,7 @@ import pytest
 
 from cpjax.sim import control, rollout
 from cpjax.sim.tasks import ALIASES, TASKS, get_task
+from cpjax.sim.tasks.base import free_qpos as base_free_qpos
 
 CFG = rollout.RolloutConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
 SEEDS = 3
@@ -117,3 +118,36 @@ def test_every_variation_has_its_instruction():
         f"slide the block to {c} target" for c in ("green", "blue", "pink", "yellow")]
     push = TASKS["push_buttons"]
     assert [push.instruction(v).count("button") for v in range(3)] == [1, 2, 3]  # n = 1 + v % 3
+
+
+def test_pair_cap_keeps_the_touching_pairs():
+    """stack_blocks collides only its 14 closest box-box pairs (Task.max_geom_pairs): fewer
+    contact slots, and on a state where blocks touch (one stacked on another, a third pressed
+    to its side) the same penetrating contacts as the world that collides all 33 pairs."""
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver
+
+    from cpjax.sim import scene
+
+    task = TASKS["stack_blocks"]
+    capped = task.world()
+    full = scene.build_world(task.objects_xml(), task.graspable, capped.cfg, task.textures())
+    assert collision_driver.make_condim(full.mj_model).shape[0] == 24 + 4 * 33  # 6 block-table + 33 box-box pairs
+    assert collision_driver.make_condim(capped.mj_model).shape[0] == 24 + 4 * task.max_geom_pairs
+    q = jnp.asarray(capped.home_qpos)
+    z = scene.TABLE_Z + 0.025
+    for i, pos in enumerate([(0.2, 0.0, z), (0.2, 0.0, z + 0.0495), (0.2, 0.0499, z), (0.0, 0.3, z), (0.0, -0.3, z), (0.35, 0.3, z)]):
+        q = base_free_qpos(capped, q, f"block{i}", pos)
+
+    def touching(world):
+        d = mjx.make_data(world.mjx_model, impl="jax").replace(qpos=q)
+        c = jax.jit(lambda d: mjx.collision(world.mjx_model, mjx.kinematics(world.mjx_model, d)))(d)._impl.contact
+        dist, g1, g2 = (np.asarray(x) for x in (c.dist, c.geom1, c.geom2))
+        on = dist < 0
+        return sorted(zip(g1[on].tolist(), g2[on].tolist(), np.round(dist[on], 6).tolist()))
+
+    got, want = touching(capped), touching(full)
+    too_few = scene.build_world(task.objects_xml(), task.graspable, capped.cfg, task.textures(), max_geom_pairs=2)
+    assert len({(a, b) for a, b, _ in want if a != b and capped.mj_model.geom_type[a] == capped.mj_model.geom_type[b]}) == 3  # 0-1, 0-2, 1 over 2's edge
+    assert got == want
+    assert touching(too_few) != want  # a cap under the touching pairs does lose contacts

@@ -67,6 +67,11 @@ class Task:
     # yaws into [-pi / n, pi / n). The training step folds yaw-augmented labels back into that
     # range, so one scene never gets two labels (see render.augment.fold_yaw). 1: no symmetry.
     yaw_symmetry: int = 1
+    # MJX collides every candidate geom pair of a kind at every step (four contact slots a
+    # box-box pair), touching or not. > 0: collide only this many closest pairs of each kind
+    # (MJX's max_geom_pairs, a bounding-sphere broad phase; planes are exempt). Set it above
+    # the most pairs whose bounding spheres overlap at once, and none that can touch is lost.
+    max_geom_pairs: int = -1
 
     def objects_xml(self) -> str:
         raise NotImplementedError
@@ -106,7 +111,8 @@ class Task:
 
 @functools.lru_cache(maxsize=None)
 def _world(task: Task, cfg: scene.SceneConfig) -> scene.World:
-    return scene.build_world(task.objects_xml(), task.graspable, cfg, task.textures())
+    return scene.build_world(task.objects_xml(), task.graspable, cfg, task.textures(),
+                             max_geom_pairs=task.max_geom_pairs)
 
 
 # --- shared helpers -----------------------------------------------------------------------------

@@ -138,6 +138,10 @@ class PutGroceriesInCupboard(base.Task):
     n_variations = len(GROCERIES)
     max_keyframes = 5
     graspable = BODIES
+    # 36 box-box pairs (groceries with the hand, fingers and the cupboard floor), at most 9 with
+    # overlapping bounding spheres at once along 18 expert episodes (benchmarks/contact_pairs.py):
+    # collide the 16 closest, 100 contact slots instead of 180.
+    max_geom_pairs = 16
     template = "put the {item} in the cupboard"
 
     def objects_xml(self) -> str:

@@ -39,6 +39,10 @@ class StackBlocks(base.Task):
     graspable = tuple(f"block{i}" for i in range(N_TARGET + N_DISTRACT))
     template = "stack {n} {colour} blocks"
     yaw_symmetry = 4  # square blocks: grasp yaws folded to [-45, 45) (base.grasp_yaw); place yaw 0
+    # 33 box-box pairs (blocks with blocks, hand and fingers), at most 8 of them with overlapping
+    # bounding spheres at once along 24 expert episodes (benchmarks/contact_pairs.py): collide
+    # the 14 closest, 80 contact slots instead of 156.
+    max_geom_pairs = 14
 
     def objects_xml(self) -> str:
         blocks = "\n".join(
