@@ -3,9 +3,9 @@ expert would not give the augmented scene.
 
     python benchmarks/slide_block_labels.py [--draws 4000] [--out labels.json]
 
-slide_block's expert pushes along an L-path and picks one of the two (which leg first) by a
-rule set in the world frame: the corner farther from the robot, unless only the other is in
-reach. Augmentation turns the scene by a yaw about the keyframe's point and shifts it; its label
+slide_block's expert pushes along an L-path and picks one of the two (which leg first): the
+longer leg first (a rule in the block's frame, which moving the scene keeps), unless only the
+other path is in reach, a test in the world frame. Augmentation turns the scene by a yaw about the keyframe's point and shifts it; its label
 is the original keyframe moved with the scene. Where the expert, run on the moved scene, starts
 the other L-path, the same kind of scene is labelled both ways. For each augmentation setting
 this counts those draws, running the task's own expert (`SlideBlockToColorTarget.expert`) on
@@ -32,12 +32,13 @@ from cpjax.sim.tasks import base, get_task  # noqa: E402
 from cpjax.sim.tasks import slide_block as sb  # noqa: E402
 
 TASK = get_task("slide_block_to_color_target")
+WORLD = TASK.world()  # the expert checks its L-paths with the executor's IK
 
 
 def _first_keyframe(info: sb.Info) -> jax.Array:
     """[3] position of the expert's first keyframe (the hover behind the block)."""
     ep = base.Episode(jnp.int32(0), None, None, info)
-    return TASK.expert(None, None, ep)[0][0, :3]
+    return TASK.expert(WORLD, None, ep)[0][0, :3]
 
 
 def _moved(info: sb.Info, yaw, shift, pivot) -> sb.Info:

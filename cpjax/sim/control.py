@@ -176,6 +176,22 @@ def ik_best(rb: Robot, pos, quat, q_now, cfg: ControlConfig):
     return qs[i], pe[i], re[i], good[i]
 
 
+def reaches(rb: Robot, keyposes: jax.Array, cfg: ControlConfig = ControlConfig()) -> jax.Array:
+    """bool: `execute`'s IK reaches every keypose of `keyposes` [K, 9] in turn from the home
+    posture (each solve seeded by the last solution, as executing them would be), and the
+    pre-pose of each one approached with ignore_collision = 0. Lets an expert check a path
+    before it commits to it."""
+
+    def body(q, kp):
+        pos, quat = kp[:3], geo.normalize(kp[3:7])
+        q_goal, _, _, ok = ik_best(rb, pos, quat, q, cfg)
+        pre = pos - cfg.pre_pose_dist * geo.quat_rotate(quat, jnp.array([0.0, 0.0, 1.0]))
+        ok_pre = ik_best(rb, pre, quat, q_goal, cfg)[3] | (kp[8] > 0.5)
+        return jnp.where(ok, q_goal, q), ok & ok_pre
+
+    return jnp.all(jax.lax.scan(body, jnp.asarray(robot.Q_HOME, jnp.float32), keyposes)[1])
+
+
 def _slerp(a: jax.Array, b: jax.Array, t: jax.Array) -> jax.Array:
     """Shortest-arc spherical interpolation between unit quaternions."""
     b = b * jnp.where(jnp.sum(a * b) < 0, -1.0, 1.0)

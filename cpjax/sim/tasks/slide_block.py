@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax.sim import scene
+from cpjax.sim import control, scene
 from cpjax.sim.tasks import base
 
 TARGETS = (("green", (0.0, 0.6, 0.1)), ("blue", (0.05, 0.2, 0.9)), ("pink", (1.0, 0.55, 0.75)),
@@ -27,7 +27,6 @@ SUCCESS_RADIUS = 0.04
 # of sliding on for decimetres after the executor's fast pushes.
 BLOCK_DAMPING = 15.0
 REGION = ((0.1, 0.36), (-0.26, 0.26))
-REACH_X, REACH_Y = 0.42, 0.32  # an L-path corner beyond these is out of the hand's reach
 FINGER_HALF_X = 0.009  # closed fingers' half thickness along the push
 TARGET_RGBA = np.array([(*c, 1.0) for _, c in TARGETS], np.float32)
 
@@ -83,8 +82,11 @@ class SlideBlockToColorTarget(base.Task):
         pushing obliquely lets the block slip sideways along the fingers (seen: 4 cm off at
         40 degrees). So the offset to the goal is split along the block's two face normals and
         pushed leg by leg: hover behind the block, lower the closed gripper, push, lift. Of the
-        two L-paths, the expert takes the one whose corner lies farther from the robot (near
-        the base a top-down hand cannot reach the table), unless that corner is out of reach.
+        two L-paths, the expert takes the one with the longer first leg, a choice made in the
+        block's own frame, so a scene moved by the training augmentation (a yaw and a shift)
+        keeps its label; unless only the other L-path is in reach (`control.reaches`: the
+        executor's IK, keypose after keypose; near the base a top-down hand cannot reach the
+        table), and if neither is, the one whose corner lies farther from the robot.
         """
         info = ep.info
         e1 = jnp.array([jnp.cos(info.yaw), jnp.sin(info.yaw)])
@@ -114,9 +116,11 @@ class SlideBlockToColorTarget(base.Task):
 
         k_a, corner_a = l_path(e1, a, e2, b)
         k_b, corner_b = l_path(e2, b, e1, a)
-        fits = lambda c: (c[0] < REACH_X) & (jnp.abs(c[1]) < REACH_Y)  # noqa: E731
+        rb = control.robot_of(world.mjx_model)
+        reach_a, reach_b = control.reaches(rb, k_a), control.reaches(rb, k_b)
+        longer_a = jnp.abs(a) >= jnp.abs(b)  # block-frame lengths: unchanged by moving the scene
         farther_a = corner_a[0] >= corner_b[0]
-        first_a = jnp.where(fits(corner_a) == fits(corner_b), farther_a, fits(corner_a))
+        first_a = jnp.where(reach_a == reach_b, jnp.where(reach_a, longer_a, farther_a), reach_a)
         return jnp.where(first_a, k_a, k_b), jnp.int32(self.max_keyframes)
 
     def success(self, world, d, ep):
