@@ -117,7 +117,7 @@ class SlideBlockToColorTarget(base.Task):
         k_a, corner_a = l_path(e1, a, e2, b)
         k_b, corner_b = l_path(e2, b, e1, a)
         rb = control.robot_of(world.mjx_model)
-        reach_a, reach_b = control.reaches(rb, k_a), control.reaches(rb, k_b)
+        reach_a, reach_b = jax.vmap(lambda k: control.reaches(rb, k))(jnp.stack([k_a, k_b]))  # one IK program
         longer_a = jnp.abs(a) >= jnp.abs(b)  # block-frame lengths: unchanged by moving the scene
         farther_a = corner_a[0] >= corner_b[0]
         first_a = jnp.where(reach_a == reach_b, jnp.where(reach_a, longer_a, farther_a), reach_a)
