@@ -32,7 +32,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
-from cpjax.sim import control, rollout, scene  # noqa: E402
+from cpjax.sim import control, rollout  # noqa: E402
 from cpjax.sim.tasks import base, get_task  # noqa: E402
 
 
@@ -52,7 +52,7 @@ def slots(m: mujoco.MjModel) -> int:
 
 
 def measure(task: base.Task, episodes: int, every: int) -> dict:
-    world = scene.build_world(task.objects_xml(), task.graspable, task.world().cfg, task.textures())  # no cap
+    world = task.world(capped=False)
     kinds = pair_kinds(world.mj_model)
     rbound = jnp.asarray(world.mj_model.geom_rbound)
     ctl = dataclasses.replace(control.ControlConfig(), record_every=every)

@@ -34,7 +34,7 @@ from mujoco.mjx._src import collision_driver  # noqa: E402
 
 from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import config as cfgmod  # noqa: E402
-from cpjax.sim import camera, control, generate, rollout, scene  # noqa: E402
+from cpjax.sim import camera, control, generate, rollout  # noqa: E402
 from cpjax.sim.tasks import get_task  # noqa: E402
 
 
@@ -215,9 +215,7 @@ def main(argv=None):
         for spec in args.physics_tasks.split(","):
             name, _, mode = spec.partition(":")
             pt = get_task(name)
-            pw = pt.world() if mode != "all" else scene.build_world(pt.objects_xml(), pt.graspable, pt.world().cfg,
-                                                                     pt.textures())
-            physics(pw, pt, [int(b) for b in args.physics_batches.split(",")], 100, results, save, label=spec)
+            physics(pt.world(capped=mode != "all"), pt, [int(b) for b in args.physics_batches.split(",")], 100, results, save, label=spec)
     if "camera" in sections:
         cameras(world, task, [int(b) for b in args.camera_batches.split(",")], results, save)
     if "mujoco_c" in sections:

@@ -131,7 +131,7 @@ def test_pair_cap_keeps_the_touching_pairs():
 
     task = TASKS["stack_blocks"]
     capped = task.world()
-    full = scene.build_world(task.objects_xml(), task.graspable, capped.cfg, task.textures())
+    full = task.world(capped=False)
     assert collision_driver.make_condim(full.mj_model).shape[0] == 24 + 4 * 33  # 6 block-table + 33 box-box pairs
     assert collision_driver.make_condim(capped.mj_model).shape[0] == 24 + 4 * task.max_geom_pairs
     q = jnp.asarray(capped.home_qpos)

@@ -101,18 +101,19 @@ class Task:
             raise ValueError(f"variation {v} out of range for task {self.name!r}: expected 0..{self.n_variations - 1}")
         return v
 
-    def world(self, cfg: scene.SceneConfig = scene.SceneConfig()) -> scene.World:
-        """The compiled world of this task (cached per config)."""
-        return _world(self, cfg)
+    def world(self, cfg: scene.SceneConfig = scene.SceneConfig(), capped: bool = True) -> scene.World:
+        """The compiled world of this task (cached per config). capped=False: without the
+        max_geom_pairs cap, every candidate pair collided (for measuring what the cap drops)."""
+        return _world(self, cfg, capped)
 
     def __repr__(self) -> str:
         return f"<task {self.name}: {self.n_variations} variations>"
 
 
 @functools.lru_cache(maxsize=None)
-def _world(task: Task, cfg: scene.SceneConfig) -> scene.World:
+def _world(task: Task, cfg: scene.SceneConfig, capped: bool = True) -> scene.World:
     return scene.build_world(task.objects_xml(), task.graspable, cfg, task.textures(),
-                             max_geom_pairs=task.max_geom_pairs)
+                             max_geom_pairs=task.max_geom_pairs if capped else -1)
 
 
 # --- shared helpers -----------------------------------------------------------------------------
