@@ -5,7 +5,7 @@
                           [--coordinator HOST:PORT --num-processes N --process-id I]
 
 1. demos: the config's tasks x train.episodes expert demonstrations, generated into
-   data/demos/<hash of tasks, count, seed and simulator config> unless already there;
+   data/demos/<hash of tasks, count, seed, simulator config and code> unless already there;
 2. training: train.steps jitted steps, metrics.jsonl and an atomic checkpoint in --out;
 3. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
    results.json and results.md (a Markdown table) in --out, the table on stdout, then one

@@ -9,6 +9,7 @@ train state's key keeps the whole step pure, so a resumed run draws the same bat
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -49,14 +50,25 @@ class TaskIndex(NamedTuple):
     counts: jax.Array  # int32 [T]
 
 
-def demo_key(tasks: tuple[str, ...], episodes: int, seed: int, sim) -> str:
-    """A short hash naming the demos of this (tasks, count, seed, simulator config), and of each
-    task's compiled scene (its MJCF text), so a change to a task's world makes new demos."""
-    from cpjax.sim.tasks import get_task
+@functools.lru_cache(maxsize=None)
+def _simulator_fingerprint() -> str:
+    """sha256 of the simulator's source (every cpjax/sim .py file: scenes, tasks, experts,
+    executor, cameras; and cpjax/geometry.py, which they share) and MuJoCo's version: what
+    else decides the demos."""
+    import mujoco
 
-    worlds = [hashlib.sha256(get_task(t).world(sim.scene).xml.encode()).hexdigest()[:12] for t in tasks]
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256(mujoco.__version__.encode())
+    for f in sorted(root.glob("sim/**/*.py")) + [root / "geometry.py"]:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def demo_key(tasks: tuple[str, ...], episodes: int, seed: int, sim) -> str:
+    """A short hash naming the demos of this (tasks, count, seed, simulator config), and of the
+    simulator's code, so a change to a task's scene or expert makes new demos."""
     blob = json.dumps({"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim),
-                       "worlds": worlds}, sort_keys=True)
+                       "code": _simulator_fingerprint()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

@@ -99,6 +99,18 @@ def test_draw_is_task_uniform():
     assert 0.45 < frac0 < 0.55 and int(idx.max()) <= 99
 
 
+def test_demo_key_names_the_simulator_code(monkeypatch):
+    """Cached demos are named by what made them: the same settings and code give the same key,
+    another config or another version of the simulator's source another key."""
+    cfg = cfgmod.preset("cpu_tiny")
+    key = lambda sim=cfg.sim: data.demo_key(("push_buttons",), 4, 0, sim)  # noqa: E731
+    assert key() == key() and len(key()) == 12
+    assert key(dataclasses.replace(cfg.sim, batch=cfg.sim.batch + 1)) != key()
+    before = key()
+    monkeypatch.setattr(data, "_simulator_fingerprint", lambda: "edited expert")
+    assert key() != before
+
+
 def test_prepared_views_and_targets(demos):
     cfg = tiny_config()
     samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
