@@ -1,0 +1,81 @@
+"""Analysis: how much keypose error each task tolerates.
+
+    python benchmarks/keypose_noise.py [--tasks T1,T2] [--sigmas 0,0.005,0.01,0.02] [--episodes 50] [--out F]
+
+A trained policy predicts each keypose's translation to within some error (RVT-2's heatmaps
+on 112 px views: a few millimetres to a couple of centimetres). This runs each task's expert
+with independent Gaussian noise of standard deviation sigma (metres, per axis) added to every
+keyframe's translation, open loop (the keyframes are planned on the first scene, as the
+expert plans them, and not re-planned from where the objects went), and counts successes. It
+says which tasks fail on accuracy a policy cannot reach in its budget, as opposed to failing
+on what it has learnt. Open loop is pessimistic: a policy in the loop sees where a pushed
+block went and can aim its next keyframes there. Physics only (no cameras); episodes and
+variations come from the same keys for every sigma. Writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout, uninstalled
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from cpjax.config import CORE_TASKS  # noqa: E402
+from cpjax.sim import rollout  # noqa: E402
+from cpjax.sim.tasks import get_task  # noqa: E402
+
+CFG = rollout.RolloutConfig(render=False, record_wrist=False)
+
+
+def noisy_expert(world, task):
+    """Jitted (keys [E, 2], variations [E], sigma []) -> success [E]: the expert's keyframes,
+    each translation moved by N(0, sigma^2) per axis, executed open loop."""
+
+    def one(key, variation, sigma):
+        k_ep, k_noise = jax.random.split(key)
+        st = rollout.reset(world, task, k_ep, variation)
+        keyframes, _ = task.expert(world, st.d, st.ep)
+        noise = sigma * jax.random.normal(k_noise, (keyframes.shape[0], 3))
+        keyframes = keyframes.at[:, :3].add(noise)
+        st, _ = jax.lax.scan(lambda s, a: (rollout.step(world, task, s, a, CFG)[0], None), st, keyframes)
+        return task.success(world, st.d, st.ep) & ~st.failed
+
+    return jax.jit(lambda keys, variations, sigma: rollout.batched(lambda k, v: one(k, v, sigma))(keys, variations))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", default=CORE_TASKS)
+    ap.add_argument("--sigmas", default="0,0.005,0.01,0.02")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    sigmas = [float(s) for s in args.sigmas.split(",")]
+    res = {"device": jax.devices()[0].device_kind, "episodes": args.episodes, "sigmas_m": sigmas, "success": {}}
+    for name in args.tasks.split(","):
+        task = get_task(name)
+        world = task.world()
+        fn = noisy_expert(world, task)
+        keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+        variations = jnp.arange(args.episodes, dtype=jnp.int32) % task.n_variations
+        t0 = time.time()
+        rates = []
+        for s in sigmas:
+            ok = fn(keys, variations, jnp.float32(s))
+            rates.append(round(float(jnp.mean(ok)), 4))
+        res["success"][name] = dict(zip(map(str, sigmas), rates))
+        print(f"{name}: {res['success'][name]} ({time.time() - t0:.0f} s)", file=sys.stderr)
+    print(json.dumps(res))
+    if args.out:
+        Path(args.out).write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
