@@ -11,7 +11,9 @@
 #   eval18: the evaluation sweep over all 18 tasks (25 episodes x 3 seeds each, untrained policy);
 #   tasks: every registered task's expert, 100 episodes each, in one generate command;
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end (PIPELINE_ARGS: more flags;
-#     PIPELINE_NAME, default run: its folder and logs under $OUT).
+#     PIPELINE_NAME, default run: its folder and logs under $OUT). PIPELINE_VARIANTS: one run a
+#     word, its overrides comma-joined ("default" for none), into $OUT/NAME_vN, one after the other
+#     on the same machine (A/B comparisons; about 260 s a run once the first has compiled).
 #   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
@@ -47,9 +49,14 @@ for job in "$@"; do
     eval) timeout 300 python3 benchmarks/eval_throughput.py --out "$OUT/eval.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/eval.log" ;;
     tasks) timeout "${TASKS_TIMEOUT:-590}" python3 -m cpjax.sim generate --tasks all --episodes 100 --config gpu_small \
            --set sim.batch=100 --out /tmp/demos_all 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -i -e warp -e '^generate \[' | tee "$OUT/tasks.log" ;;
-    pipeline) n="${PIPELINE_NAME:-run}"
-              timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} 2>"$OUT/$n.err" | tee "$OUT/$n.log";
-              rm -rf "$OUT/$n/checkpoint"; tail -c 3000 "$OUT/$n.err" ;;
+    pipeline) i=0
+              for v in ${PIPELINE_VARIANTS:-default}; do
+                i=$((i + 1)); sets=""; [ "$v" = default ] || for x in ${v//,/ }; do sets="$sets --set $x"; done
+                n="${PIPELINE_NAME:-run}"; [ -z "${PIPELINE_VARIANTS:-}" ] || n="${n}_v$i"; echo "pipeline $n: $v"
+                timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} $sets \
+                  2>/tmp/$n.err | tee "$OUT/$n.log"
+                rm -rf "$OUT/$n/checkpoint" "$OUT/$n/results.md"; tail -c 2000 /tmp/$n.err  # at most 8 files come back
+              done ;;
     keepcache) if [ ! -d "$CACHE" ]; then echo "compilation cache: none at $CACHE (the jobs run wrote none)"; continue; fi
                tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)
                if [ "$size" -le $((30 << 20)) ]; then split -b 15m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi

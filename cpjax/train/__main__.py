@@ -9,7 +9,7 @@
 2. training: train.steps jitted steps, metrics.jsonl and an atomic checkpoint in --out;
 3. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
    results.json and results.md (a Markdown table) in --out, the table on stdout, then one
-   last line of JSON with the timings.
+   last line of JSON with the timings and the fraction of demos whose expert succeeded.
 
 Several hosts: run the same command on each with process 0's address as --coordinator, the
 host count and each host's own id (cpjax.train.distributed); all their devices train one
@@ -158,6 +158,10 @@ def cmd_train(args) -> int:
         sys.stderr.write("\n")
     t_demos = time.time() - t0
     try:
+        expert = data.demo_success(data_dir, tasks)
+    except data.DataError as e:
+        raise BadInput(str(e)) from None
+    try:
         res = loop.train(cfg, data_dir, out, resume=args.resume)
     except (data.DataError, checkpoint.CheckpointError) as e:
         raise BadInput(str(e)) from None
@@ -167,8 +171,8 @@ def cmd_train(args) -> int:
     t_train = time.time() - t0 - t_demos
     report = {"config": cfg.name, "out": str(out), "data": str(data_dir), "device": jax.devices()[0].device_kind,
               "devices": jax.device_count(), "steps": res.steps, "demo_seconds": round(t_demos, 1),
-              "train_seconds": round(t_train, 1), "train_samples_per_second": round(res.samples_per_second, 1),
-              "final_loss": res.last.get("total")}
+              "expert_success": expert, "train_seconds": round(t_train, 1),
+              "train_samples_per_second": round(res.samples_per_second, 1), "final_loss": res.last.get("total")}
     if not args.no_eval:
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
                                    _eval_progress)

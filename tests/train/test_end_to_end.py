@@ -35,6 +35,9 @@ def test_tiny_pipeline_learns_push_buttons(run):
     # runs (and 2 / 10 with twice the steps), so a pass is not luck and a fail is unlikely
     # to be (0 / 10 at a true rate of 0.3 has probability 0.03).
     assert report["success"]["push_buttons"] >= 1 / 10, report
+    # The fraction of the 32 demos whose expert succeeded, read back from the shards: the
+    # expert's own rate is 100 of 100 on this preset (README), so one failure at most here.
+    assert report["expert_success"]["push_buttons"] >= 31 / 32, report
     assert (base / "run" / "results.md").exists() and (base / "run" / "checkpoint" / "meta.json").exists()
     results = json.loads((base / "run" / "results.json").read_text())
     assert results["push_buttons"]["episodes"] == 10

@@ -92,6 +92,21 @@ def test_samples_drop_padding_keyframes_and_group_by_task(demos):
     np.testing.assert_array_equal(samples.task, [0] * 6 + [1] * 6)
 
 
+def test_demo_success_counts_the_experts_successes(tmp_path):
+    # One of stack_blocks' two demos failed: it reads 1/2, push_buttons' two 2/2; a task the
+    # dataset lacks is named.
+    path = tmp_path / "d"
+    rng = np.random.default_rng(1)
+    with dataset.DatasetWriter(path) as w:
+        for task, ok in (("push_buttons", (True, True)), ("stack_blocks", (True, False))):
+            eps = [_episode(rng) | {"success": np.bool_(o)} for o in ok]
+            arrays = {k: np.stack([e[k] for e in eps]) for k in eps[0]}
+            w.add_shard(task, arrays | {"instruction": np.array(["x"] * 2)})
+    assert data.demo_success(path, ("push_buttons", "stack_blocks")) == {"push_buttons": 1.0, "stack_blocks": 0.5}
+    with pytest.raises(data.DataError, match="open_drawer"):
+        data.demo_success(path, ("open_drawer",))
+
+
 def test_draw_is_task_uniform():
     # Task 0 has 1 sample, task 1 has 99: each task is still drawn about half the time.
     idx = data.draw(jax.random.PRNGKey(0), data.TaskIndex(jnp.array([0, 1]), jnp.array([1, 99])), 4000)
