@@ -438,7 +438,8 @@ def _task_entry(m: dict, task: str, root: Path) -> dict:
     return m["tasks"][task]
 
 
-def _read_shard(root: Path, m: dict, task: str, index: int, verify: bool) -> dict[str, np.ndarray]:
+def _read_shard(root: Path, m: dict, task: str, index: int, verify: bool,
+                names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     entry = _task_entry(m, task, root)
     n = len(entry["shards"])
     if not isinstance(index, (int, np.integer)) or not 0 <= index < n:
@@ -461,12 +462,13 @@ def _read_shard(root: Path, m: dict, task: str, index: int, verify: bool) -> dic
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise ValueError("not an npz archive")
             with z:
-                arrays = {k: z[k] for k in sorted(z.files)}
+                present = set(z.files)
+                arrays = {k: z[k] for k in sorted(present if names is None else set(names) & present)}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
         raise DatasetError(f"{file}: unreadable shard ({type(e).__name__}: {e})") from None
     fields = entry["fields"]
-    if set(arrays) != set(fields):
-        missing, extra = sorted(set(fields) - set(arrays)), sorted(set(arrays) - set(fields))
+    if present != set(fields):
+        missing, extra = sorted(set(fields) - present), sorted(present - set(fields))
         raise DatasetError(f"{file}: fields differ from the manifest (missing {missing}, extra {extra})")
     for key, arr in arrays.items():
         want = np.dtype(fields[key]["dtype"])
@@ -505,22 +507,28 @@ def iter_shards(
             yield t, i, _read_shard(root, m, t, i, verify)
 
 
-def load_task(path: str | os.PathLike, task: str, *, verify: bool = True) -> dict[str, np.ndarray]:
+def load_task(path: str | os.PathLike, task: str, *, verify: bool = True,
+              fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """All episodes of `task`: {field: array (N, ...)}, shards concatenated in order.
 
     N is the task's total episode count. Unicode fields take the widest width of any shard.
+    `fields` reads only those (each shard's other members stay unread, unless `verify` reads
+    the whole file for its checksum); a field the manifest does not list is a DatasetError.
     """
     root = Path(path)
     m = load_manifest(root)
     entry = _task_entry(m, task, root)
     total = entry["episodes"]
+    names = tuple(sorted(entry["fields"])) if fields is None else tuple(fields)
+    unknown = [k for k in names if k not in entry["fields"]]
+    if unknown:
+        raise DatasetError(f"{root / MANIFEST_NAME}: tasks.{task} has no field {unknown[0]!r}")
     # Preallocated rather than np.concatenate: peak memory is the result plus one shard.
-    out = {
-        k: np.empty((total, *f["shape_tail"]), dtype=np.dtype(f["dtype"])) for k, f in sorted(entry["fields"].items())
-    }
+    out = {k: np.empty((total, *entry["fields"][k]["shape_tail"]), dtype=np.dtype(entry["fields"][k]["dtype"]))
+           for k in names}
     start = 0
     for i, rec in enumerate(entry["shards"]):
-        arrays = _read_shard(root, m, task, i, verify)
+        arrays = _read_shard(root, m, task, i, verify, names)
         stop = start + rec["episodes"]
         for k, a in arrays.items():
             out[k][start:stop] = a

@@ -97,30 +97,18 @@ def ensure_demos(root: str | os.PathLike, tasks: tuple[str, ...], episodes: int,
 
 
 def demo_success(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, float]:
-    """{task: the fraction of its demos whose expert succeeded}, read from each shard's
-    `success` field alone (no checksums: `load_samples` verifies every shard before training).
-    Raises DataError naming the dataset or shard it cannot read."""
+    """{task: the fraction of its demos whose expert succeeded}, from the shards' `success`
+    field alone (no checksums: `load_samples` verifies every shard before training). Raises
+    DataError naming the dataset, task or shard it cannot read."""
     from cpjax.sim import dataset
 
-    root = Path(root)
-    try:
-        m = dataset.load_manifest(root)
-    except dataset.DatasetError as e:
-        raise DataError(str(e)) from None
     out = {}
     for name in tasks:
-        entry = m["tasks"].get(name)
-        if entry is None:
-            raise DataError(f"{root}: no demos of {name!r}")
-        ok = n = 0
-        for rec in entry["shards"]:
-            try:
-                with np.load(root / rec["file"], allow_pickle=False) as z:
-                    success = z["success"]
-            except (OSError, ValueError, KeyError) as e:
-                raise DataError(f"{root / rec['file']}: cannot read its success field ({e})") from None
-            ok, n = ok + int(np.sum(success)), n + len(success)
-        out[name] = ok / max(n, 1)
+        try:
+            success = dataset.load_task(root, name, verify=False, fields=("success",))["success"]
+        except dataset.DatasetError as e:
+            raise DataError(str(e)) from None
+        out[name] = float(np.mean(success)) if len(success) else 0.0
     return out
 
 

@@ -81,6 +81,13 @@ def test_round_trip_bit_exact(tmp_path):
         assert _same_bits(whole[k], np.concatenate([shards[0][1][k], shards[1][1][k]])), k
     assert whole["instruction"][3] == "pick up the red block ünïcödé"  # seed 1, episode 0
 
+    # Some fields only: the same bits as the whole load's; a field no shard has is named.
+    part = ds.load_task(out, "open_drawer", fields=("success", "instruction"))
+    assert sorted(part) == ["instruction", "success"]
+    assert all(_same_bits(part[k], whole[k]) for k in part)
+    with pytest.raises(DatasetError, match="no field 'sucess'"):
+        ds.load_task(out, "open_drawer", fields=("sucess",))
+
     # The shard is an ordinary npz: plain NumPy reads it without pickle.
     with np.load(out / "stack" / "shard_00000.npz", allow_pickle=False) as z:
         assert _same_bits(z["ids"], shards[2][1]["ids"])
