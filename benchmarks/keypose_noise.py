@@ -6,7 +6,8 @@ A trained policy predicts each keypose's translation to within some error (RVT-2
 on 112 px views: a few millimetres to a couple of centimetres). This runs each task's expert
 with independent Gaussian noise of standard deviation sigma (metres, per axis) added to every
 keyframe's translation, open loop (the keyframes are planned on the first scene, as the
-expert plans them, and not re-planned from where the objects went), and counts successes. It
+expert plans them, and not re-planned from where the objects went), and counts an episode a
+success once the task's success test holds after a keyframe, as the evaluation sweep does. It
 says which tasks fail on accuracy a policy cannot reach in its budget, as opposed to failing
 on what it has learnt. Open loop is pessimistic: a policy in the loop sees where a pushed
 block went and can aim its next keyframes there. Physics only (no cameras); episodes and
@@ -40,11 +41,20 @@ def noisy_expert(world, task):
     def one(key, variation, sigma):
         k_ep, k_noise = jax.random.split(key)
         st = rollout.reset(world, task, k_ep, variation)
-        keyframes, _ = task.expert(world, st.d, st.ep)
-        noise = sigma * jax.random.normal(k_noise, (keyframes.shape[0], 3))
-        keyframes = keyframes.at[:, :3].add(noise)
-        st, _ = jax.lax.scan(lambda s, a: (rollout.step(world, task, s, a, CFG)[0], None), st, keyframes)
-        return task.success(world, st.d, st.ep) & ~st.failed
+        keyframes, n = task.expert(world, st.d, st.ep)
+        noisy = keyframes.at[:, :3].add(sigma * jax.random.normal(k_noise, (keyframes.shape[0], 3)))
+        # The padding rows after the expert's n keyframes repeat its last one (a no-op move):
+        # they repeat the last noisy one, so no extra moves are made.
+        valid = jnp.arange(keyframes.shape[0]) < n
+        keyframes = jnp.where(valid[:, None], noisy, noisy[jnp.maximum(n - 1, 0)])
+
+        def body(c, a):  # success counts once reached, as in the evaluation sweep
+            s, ok = c
+            s = rollout.step(world, task, s, a, CFG)[0]
+            return (s, ok | (task.success(world, s.d, s.ep) & ~s.failed)), None
+
+        (st, ok), _ = jax.lax.scan(body, (st, jnp.bool_(False)), keyframes)
+        return ok
 
     return jax.jit(lambda keys, variations, sigma: rollout.batched(lambda k, v: one(k, v, sigma))(keys, variations))
 
