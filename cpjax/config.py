@@ -36,7 +36,8 @@ class TrainConfig:
     """Demos, optimisation and augmentation of `python -m cpjax.train`."""
 
     tasks: str = CORE_TASKS  # comma-separated task names
-    episodes: int = 10  # expert demos a task
+    episodes: int = 10  # expert demos a task to train on
+    val_episodes: int = 0  # held-out demos a task after those, for cpjax.train.validate (0: none)
     demo_seed: int = 0
     batch: int = 8  # global batch, split over the local devices
     steps: int = 300
@@ -92,7 +93,7 @@ PRESETS = {
                       text_depth=1, head_hidden=64, remat=False),
         # No yaw augmentation at this size: with a handful of demos the tiny network cannot
         # read a +-45 degree scene rotation back out, and every expert keypose has yaw 0.
-        train=TrainConfig(tasks="push_buttons", episodes=32, batch=8, steps=600, lr=4e-3, warmup=20, aug_yaw=0.0,
+        train=TrainConfig(tasks="push_buttons", episodes=32, val_episodes=8, batch=8, steps=600, lr=4e-3, warmup=20, aug_yaw=0.0,
                           log_every=10, ckpt_every=100),
         eval=EvalConfig(episodes=10, seeds=1, max_steps=8),
     ),
@@ -101,14 +102,14 @@ PRESETS = {
         sim=SimConfig(batch=256),
         net=NetConfig(image_size=112, patch=8, width=256, heads=8, depth_view=2, depth_joint=2, im_channels=32,
                       head_hidden=256, bf16=True, remat=False),
-        train=TrainConfig(episodes=100, batch=64, steps=2000, lr=2e-3, warmup=100, log_every=50, ckpt_every=500),
+        train=TrainConfig(episodes=100, val_episodes=25, batch=64, steps=2000, lr=2e-3, warmup=100, log_every=50, ckpt_every=500),
         eval=EvalConfig(episodes=25, seeds=3, max_steps=25),
     ),
     "paper": Config(
         "paper",
         sim=SimConfig(batch=512),
         net=NetConfig(bf16=True),
-        train=TrainConfig(episodes=100, batch=512, steps=32500, warmup=2000, lamb_8bit=True, log_every=100,
+        train=TrainConfig(episodes=100, val_episodes=25, batch=512, steps=32500, warmup=2000, lamb_8bit=True, log_every=100,
                           ckpt_every=2500),
         eval=EvalConfig(),
     ),

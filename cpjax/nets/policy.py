@@ -101,9 +101,19 @@ def _point(cams, heat):
     return hmlib.heatmaps_to_point(cams, prob)[0]
 
 
+class Inference(NamedTuple):
+    action: jax.Array  # [B, 9]: world translation, quaternion (w, x, y, z), gripper open, ignore collision
+    point1: jax.Array  # [B, 3]: stage 1's point, world metres (stage 2 zooms in about it)
+
+
 def act(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> jax.Array:
     """Keypose actions [B, 9] (world translation, quaternion wxyz, gripper open, ignore
     collision) for a batch of observations (images [B, 4, H, W, ...])."""
+    return infer(params, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg).action
+
+
+def infer(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> Inference:
+    """`act` with stage 1's point beside the action (for diagnostics: cpjax.train.validate)."""
     cams1 = camlib.static_cameras(cfg.image_size)
     clouds = jax.vmap(lambda *o: cl.to_cube(cl.fuse(*o)))(rgb, depth, intrinsics, cam2world)
     views1 = jax.vmap(lambda c: stage1_views(c, cfg))(clouds)
@@ -119,8 +129,9 @@ def act(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens
     quat = geo.euler_bins_to_quat(bins, cfg.rot_bins)
     grip = jnp.argmax(h.gripper, -1).astype(jnp.float32)
     coll = jnp.argmax(h.collision, -1).astype(jnp.float32)
-    return jnp.concatenate([cl.denormalise(p2), quat, grip[:, None], coll[:, None]], -1)
+    return Inference(jnp.concatenate([cl.denormalise(p2), quat, grip[:, None], coll[:, None]], -1),
+                     cl.denormalise(p1))
 
 
-__all__ = ["PolicyParams", "TrainOut", "act", "decay_mask", "encode", "forward_train", "init_policy", "num_params",
-           "stage1_views", "stage2_views"]
+__all__ = ["Inference", "PolicyParams", "TrainOut", "act", "decay_mask", "encode", "forward_train", "infer",
+           "init_policy", "num_params", "stage1_views", "stage2_views"]

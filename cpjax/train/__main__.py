@@ -4,10 +4,14 @@
                           [--out runs/NAME] [--data DIR] [--resume] [--no-eval] [--video N]
                           [--coordinator HOST:PORT --num-processes N --process-id I]
 
-1. demos: the config's tasks x train.episodes expert demonstrations, generated into
-   data/demos/<hash of tasks, count, seed, simulator config and code> unless already there;
-2. training: train.steps jitted steps, metrics.jsonl and an atomic checkpoint in --out;
-3. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
+1. demos: train.episodes + train.val_episodes expert demonstrations of each of the config's
+   tasks, generated into data/demos/<hash of tasks, count, seed, simulator config and code>
+   unless already there;
+2. training: train.steps jitted steps on the first train.episodes demos of each task,
+   metrics.jsonl and an atomic checkpoint in --out;
+3. validation (train.val_episodes > 0): the policy's keypose error at every keyframe of the
+   held-out demos, validation.json and a table (cpjax.train.validate);
+4. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
    results.json and results.md (a Markdown table) in --out, the table on stdout, then one
    last line of JSON with the timings and the fraction of demos whose expert succeeded.
 
@@ -134,13 +138,14 @@ def cmd_train(args) -> int:
     tasks = cfg.train.task_list
     out = Path(args.out or f"runs/{cfg.name}")
     t0 = time.time()
+    n_demos = cfg.train.episodes + cfg.train.val_episodes  # the held-out ones come last
     data_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(
-        tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim)
+        tasks, n_demos, cfg.train.demo_seed, cfg.sim)
     counts = {}
 
     def demo_progress(task, n):
         counts[task] = counts.get(task, 0) + n
-        sys.stderr.write(f"\rdemos {task}: {counts[task]}/{cfg.train.episodes} ({time.time() - t0:.0f}s) ")
+        sys.stderr.write(f"\rdemos {task}: {counts[task]}/{n_demos} ({time.time() - t0:.0f}s) ")
         sys.stderr.flush()
 
     from cpjax.sim import dataset
@@ -149,7 +154,7 @@ def cmd_train(args) -> int:
         # Process 0 first; the others then find its demos (shared disk) or make the same ones.
         for turn in (True, False):
             if is_writer() == turn:
-                data.ensure_demos(data_dir, tasks, cfg.train.episodes, cfg.train.demo_seed, cfg.sim, demo_progress)
+                data.ensure_demos(data_dir, tasks, n_demos, cfg.train.demo_seed, cfg.sim, demo_progress)
             if jax.process_count() > 1:
                 multihost_utils.sync_global_devices(f"demos {turn}")
     except dataset.DatasetError as e:
@@ -159,8 +164,13 @@ def cmd_train(args) -> int:
     t_demos = time.time() - t0
     try:
         expert = data.demo_success(data_dir, tasks)
+        held = data.demo_counts(data_dir, tasks)
     except data.DataError as e:
         raise BadInput(str(e)) from None
+    short = {t: n for t, n in held.items() if n < cfg.train.episodes}
+    if short:
+        t, n = next(iter(short.items()))
+        raise BadInput(f"{data_dir}: {t!r} has {n} demos, fewer than train.episodes={cfg.train.episodes}")
     try:
         res = loop.train(cfg, data_dir, out, resume=args.resume)
     except (data.DataError, checkpoint.CheckpointError) as e:
@@ -173,18 +183,49 @@ def cmd_train(args) -> int:
               "devices": jax.device_count(), "steps": res.steps, "demo_seconds": round(t_demos, 1),
               "expert_success": expert, "train_seconds": round(t_train, 1),
               "train_samples_per_second": round(res.samples_per_second, 1), "final_loss": res.last.get("total")}
+    if cfg.train.val_episodes:
+        report["validation"] = _validate(res.state.params, cfg, data_dir, tasks, held, out)
     if not args.no_eval:
+        t_eval = time.time()
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
                                    _eval_progress)
         if is_writer():
             print(_write_results(out, results, videos))
-        report["eval_seconds"] = round(time.time() - t0 - t_demos - t_train, 1)
+        report["eval_seconds"] = round(time.time() - t_eval, 1)
         report["success"] = {k: r["success_mean"] for k, r in results.items()}
         report["average_success"] = sum(report["success"].values()) / len(results)
     report["total_seconds"] = round(time.time() - t0, 1)
     if is_writer():
         print(json.dumps(report))
     return 0
+
+
+def _validate(params, cfg, data_dir, tasks, held, out):
+    """Held-out keypose error (cpjax.train.validate) on the demos after the training ones:
+    validation.json and a table; the report's summary, or None when the dataset (--data) holds
+    no demos after them."""
+    from cpjax.train import data, validate
+    from cpjax.train.distributed import is_writer
+
+    n = cfg.train.val_episodes
+    if any(held[t] < cfg.train.episodes + n for t in tasks):
+        sys.stderr.write(f"validation skipped: {data_dir} holds fewer than train.episodes + train.val_episodes = "
+                         f"{cfg.train.episodes + n} demos of some task\n")
+        return None
+    t0 = time.time()
+    try:  # training has just verified these shards' checksums
+        val = validate.validate(params, cfg, data_dir, tasks, cfg.train.episodes, n, verify=False)
+    except data.DataError as e:
+        sys.stderr.write(f"validation skipped: {e}\n")
+        return None
+    if is_writer():
+        tmp = out / ".validation.json.tmp"
+        tmp.write_text(json.dumps(val, indent=1, sort_keys=True))
+        tmp.replace(out / "validation.json")
+        print(validate.markdown_table(val))
+    keys = ("samples", "translation_mm_median", "within_10mm", "stage1_mm_median", "rotation_within_10deg",
+            "gripper_accuracy")
+    return {"seconds": round(time.time() - t0, 1), **{t: {k: r[k] for k in keys} for t, r in val.items()}}
 
 
 def run_evaluate_cli(argv=None) -> int:

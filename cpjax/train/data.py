@@ -112,27 +112,59 @@ def demo_success(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, f
     return out
 
 
+def demo_counts(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, int]:
+    """{task: how many demos the dataset holds}, from its manifest. Raises DataError."""
+    from cpjax.sim import dataset
+
+    try:
+        m = dataset.load_manifest(root)
+    except dataset.DatasetError as e:
+        raise DataError(str(e)) from None
+    out = {}
+    for name in tasks:
+        if name not in m.get("tasks", {}):
+            raise DataError(f"{Path(root) / dataset.MANIFEST_NAME}: no demos of task {name!r}")
+        out[name] = int(m["tasks"][name]["episodes"])
+    return out
+
+
 def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int, text_vocab: int,
-                 successful_only: bool = True) -> tuple[Samples, TaskIndex]:
+                 successful_only: bool = True, episodes: tuple[int, int] | None = None,
+                 verify: bool = True) -> tuple[Samples, TaskIndex]:
     """Every keyframe of every (successful) demo of `tasks`, as host arrays, grouped by task.
 
+    episodes: (start, stop) takes each task's demos start..stop-1 (the pipeline trains on the
+    first train.episodes and validates on the next train.val_episodes); None takes them all.
+    verify: check every shard's sha256 (False only for shards this process has just verified).
     Padding keyframes (index >= the demo's keyframe count) are dropped. Raises DataError naming
-    the dataset, task or shard when something is missing or fails its checksum.
+    the dataset, task or shard when something is missing, fails its checksum or holds fewer
+    demos than `episodes` asks for.
     """
     from cpjax.sim import dataset
 
     parts, starts, counts = [], [], []
     n = 0
     for t, name in enumerate(tasks):
+        wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
         try:
-            d = dataset.load_task(root, name)
+            listed = dataset.load_manifest(root)["tasks"].get(name, {}).get("fields", {})
+            missing = [f for f in wanted if f not in listed]
+            # Only what a sample holds: the wrist-camera videos stay on disk (still checksummed).
+            d = None if (listed and missing) else dataset.load_task(root, name, verify=verify, fields=wanted)
         except dataset.DatasetError as e:
             raise DataError(str(e)) from None
         except (OSError, ValueError, KeyError) as e:
             raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
-        missing = [f for f in SAMPLE_FIELDS + ("n_keyframes", "instruction", "success") if f not in d]
-        if missing:
+        if d is None:
             raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
+        if episodes is not None:
+            lo, hi = episodes
+            held = len(d["success"])
+            if not 0 <= lo < hi:
+                raise DataError(f"{root}: demos {lo}..{hi - 1} of {name!r} is not a range of demos")
+            if held < hi:
+                raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
+            d = {k: v[lo:hi] for k, v in d.items()}
         k = d["action"].shape[1]
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:

@@ -39,7 +39,8 @@ def _scalars(m: dict) -> dict:
 
 
 def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True) -> TrainResult:
-    """Train `cfg` on the demos in `data_dir`; checkpoints and metrics.jsonl go to `out_dir`.
+    """Train `cfg` on the first train.episodes demos a task in `data_dir` (those after them
+    are held out for validation); checkpoints and metrics.jsonl go to `out_dir`.
 
     resume: continue from out_dir/checkpoint (which must come from the same config, but for
     the step count and logging); with the same train.steps the continued run equals an
@@ -47,7 +48,8 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     Raises data.DataError, checkpoint.CheckpointError, TrainError.
     """
     out = Path(out_dir)
-    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab,
+                                       episodes=(0, cfg.train.episodes))
     mesh = make_mesh()
     state = init_state(cfg)
     ckpt = out / CKPT_NAME

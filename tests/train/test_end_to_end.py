@@ -8,8 +8,9 @@ import pytest
 from cpjax.train.__main__ import EXIT_BAD_INPUT, main
 from cpjax.train.evaluate import main as eval_main
 
-# The default command, `python -m cpjax.train` (cpu_tiny: 32 push_buttons demos, 600 steps,
-# 10 evaluation episodes; about 3 minutes on 2 cores with a warm compilation cache).
+# The default command, `python -m cpjax.train` (cpu_tiny: 32 push_buttons demos to train on and
+# 8 held out, 600 steps, validation, 10 evaluation episodes; about 4 minutes on 2 cores with a
+# warm compilation cache).
 SMALL: list[str] = []
 
 
@@ -35,10 +36,21 @@ def test_tiny_pipeline_learns_push_buttons(run):
     # runs (and 2 / 10 with twice the steps), so a pass is not luck and a fail is unlikely
     # to be (0 / 10 at a true rate of 0.3 has probability 0.03).
     assert report["success"]["push_buttons"] >= 1 / 10, report
-    # The fraction of the 32 demos whose expert succeeded, read back from the shards: the
+    # The fraction of the 40 demos whose expert succeeded, read back from the shards: the
     # expert's own rate is 100 of 100 on this preset (README), so one failure at most here.
-    assert report["expert_success"]["push_buttons"] >= 31 / 32, report
+    assert report["expert_success"]["push_buttons"] >= 39 / 40, report
     assert (base / "run" / "results.md").exists() and (base / "run" / "checkpoint" / "meta.json").exists()
+    # Validation on the 8 held-out demos (2 to 6 keyframes each): every keyframe was scored.
+    # The presses (odd keyframes: straight down from the hover pose the policy sees the hand
+    # at) are the easy part: a development run put all 13 within 1 cm (median 2.2 mm), while
+    # an untrained policy's points land anywhere in the 1 m scene; the hovers (even keyframes)
+    # need the right colour, which this preset mostly gets wrong.
+    val = json.loads((base / "run" / "validation.json").read_text())["push_buttons"]
+    assert val["demos"] == 8 and 16 <= val["samples"] <= 48, val
+    assert report["validation"]["push_buttons"]["samples"] == val["samples"]
+    presses = [r for k, r in val["per_keyframe"].items() if int(k) % 2 == 1]
+    near = sum(r["within_10mm"] * r["samples"] for r in presses) / sum(r["samples"] for r in presses)
+    assert near >= 0.75, val
     results = json.loads((base / "run" / "results.json").read_text())
     assert results["push_buttons"]["episodes"] == 10
 

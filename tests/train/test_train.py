@@ -16,7 +16,8 @@ import pytest
 from cpjax import config as cfgmod
 from cpjax import geometry as geo
 from cpjax.sim import dataset
-from cpjax.train import checkpoint, data, loop
+from cpjax.nets import policy
+from cpjax.train import checkpoint, data, loop, validate
 from cpjax.train.step import init_state, make_mesh, make_train_step, prepare_one, replicate
 
 HW = 16
@@ -25,8 +26,8 @@ HW = 16
 def tiny_config(**train):
     cfg = cfgmod.preset("cpu_tiny")
     net = dataclasses.replace(cfg.net, image_size=16, patch=4, width=32, heads=2, im_channels=8, head_hidden=16)
-    tr = dataclasses.replace(cfg.train, tasks="push_buttons,stack_blocks", batch=2, steps=4, warmup=1, log_every=1,
-                             ckpt_every=2, lr=1e-3)
+    tr = dataclasses.replace(cfg.train, tasks="push_buttons,stack_blocks", episodes=2, val_episodes=0, batch=2, steps=4,
+                             warmup=1, log_every=1, ckpt_every=2, lr=1e-3)
     return dataclasses.replace(cfg, net=net, train=dataclasses.replace(tr, **train))
 
 
@@ -238,3 +239,63 @@ def test_corrupt_or_missing_demos_are_named(demos, tmp_path):
         data.load_samples(broken, ("push_buttons", "stack_blocks"), 16, 1024)
     with pytest.raises(data.DataError, match="open_drawer"):
         data.load_samples(demos, ("open_drawer",), 16, 1024)
+
+
+def test_samples_take_a_range_of_demos(demos):
+    # Demo 1 of each task alone: its 3 real keyframes, the same arrays as in the full load.
+    full, _ = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024)
+    part, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024, episodes=(1, 2))
+    np.testing.assert_array_equal(index.counts, [3, 3])
+    np.testing.assert_array_equal(part.action, full.action[[3, 4, 5, 9, 10, 11]])
+    with pytest.raises(data.DataError, match="'push_buttons' has 2 demos, fewer than the 3 asked for"):
+        data.load_samples(demos, ("push_buttons",), 16, 1024, episodes=(0, 3))
+    assert data.demo_counts(demos, ("push_buttons", "stack_blocks")) == {"push_buttons": 2, "stack_blocks": 2}
+
+
+def test_rotation_error_is_up_to_the_yaw_symmetry():
+    q = lambda *deg: np.asarray(geo.euler_xyz_to_quat(jnp.radians(jnp.asarray(deg, jnp.float32))))  # noqa: E731
+    true = np.stack([q(180, 0, 10)] * 3)
+    pred = np.stack([q(180, 0, 100), q(180, 0, 190), q(180, 0, 25)])
+    # A quarter turn is no error under 4-fold symmetry, a half turn none under 2-fold; the
+    # third is 15 degrees off whatever the symmetry.
+    np.testing.assert_allclose(validate.rotation_error_deg(pred, true, 1), [90, 180, 15], atol=0.05)
+    np.testing.assert_allclose(validate.rotation_error_deg(pred, true, 2), [90, 0, 15], atol=0.05)
+    np.testing.assert_allclose(validate.rotation_error_deg(pred, true, 4), [0, 0, 15], atol=0.05)
+
+
+def test_summary_counts_planted_errors(demos):
+    # Keyframes 0, 1, 2 of both demos of push_buttons; predictions off by 3 mm, 8 mm and 3 cm
+    # along x (stage 1 by 5 cm), the rotation exact, the gripper wrong on keyframe 2 only.
+    samples, _ = data.load_samples(demos, ("push_buttons",), 16, 1024)
+    samples = samples._replace(proprio=samples.proprio.copy())
+    samples.proprio[:, 3] = [0, 1, 2, 0, 1, 2]
+    act = samples.action.copy()
+    off = np.array([0.003, 0.008, 0.03] * 2)
+    act[:, 0] += off
+    act[[2, 5], 7] = 1.0 - act[[2, 5], 7]
+    p1 = samples.action[:, :3] + [0.05, 0.0, 0.0]
+    r = validate.summarise(policy.Inference(act, p1), samples, symmetry=4, demos=2)
+    assert r["samples"] == 6 and r["demos"] == 2
+    assert r["translation_mm_median"] == pytest.approx(8.0, abs=0.01)
+    third = lambda k: pytest.approx(k / 3, abs=1e-4)  # noqa: E731  (fractions are rounded to 4 places)
+    assert (r["within_5mm"], r["within_10mm"], r["within_20mm"]) == (third(1), third(2), third(2))
+    assert r["stage1_mm_median"] == pytest.approx(50.0, abs=0.01)
+    assert r["rotation_deg_median"] < 0.1 and r["rotation_within_10deg"] == 1.0
+    assert r["gripper_accuracy"] == third(2) and r["collision_accuracy"] == 1.0
+    assert sorted(r["per_keyframe"]) == [0, 1, 2]
+    assert r["per_keyframe"][2]["gripper_accuracy"] == 0.0 and r["per_keyframe"][2]["samples"] == 2
+    assert r["per_keyframe"][0]["translation_mm_median"] == pytest.approx(3.0, abs=0.01)
+
+
+def test_validate_reads_the_held_out_demos(compiled, demos):
+    # The untrained tiny policy on demo 1 of each task: 3 keyframes each, every figure finite
+    # and in range, and a row a task in the table.
+    cfg, *_ = compiled
+    val = validate.validate(init_state(cfg).params, cfg, demos, cfg.train.task_list, first=1, count=1)
+    assert set(val) == {"push_buttons", "stack_blocks"}
+    for r in val.values():
+        assert r["samples"] == 3 and r["demos"] == 1
+        assert np.isfinite(r["translation_mm_median"]) and 0 <= r["within_10mm"] <= 1
+        assert 0 <= r["rotation_deg_median"] <= 180 and 0 <= r["gripper_accuracy"] <= 1
+    table = validate.markdown_table(val)
+    assert table.count("\n| push_buttons (3) |") == 1 and table.count("\n| stack_blocks (3) |") == 1
