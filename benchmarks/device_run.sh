@@ -13,7 +13,8 @@
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end (PIPELINE_ARGS: more flags;
 #     PIPELINE_NAME, default run: its folder and logs under $OUT). PIPELINE_VARIANTS: one run a
 #     word, its overrides comma-joined ("default" for none), into $OUT/NAME_vN, one after the other
-#     on the same machine (A/B comparisons; about 260 s a run once the first has compiled).
+#     on the same machine (A/B comparisons; about 260 s a run once the first has compiled). Each
+#     run comes back as NAME.log (its stdout) and NAME.json (results, validation and metrics).
 #   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
@@ -55,7 +56,8 @@ for job in "$@"; do
                 n="${PIPELINE_NAME:-run}"; [ -z "${PIPELINE_VARIANTS:-}" ] || n="${n}_v$i"; echo "pipeline $n: $v"
                 timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} $sets \
                   2>/tmp/$n.err | tee "$OUT/$n.log"
-                rm -rf "$OUT/$n/checkpoint" "$OUT/$n/results.md"; tail -c 2000 /tmp/$n.err  # at most 8 files come back
+                # At most 8 files come back: a run's results, validation and metrics go into one $OUT/NAME.json.
+                python3 benchmarks/_pack_run.py "$OUT/$n" && rm -rf "$OUT/$n"; tail -c 2000 /tmp/$n.err
               done ;;
     keepcache) if [ ! -d "$CACHE" ]; then echo "compilation cache: none at $CACHE (the jobs run wrote none)"; continue; fi
                tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)

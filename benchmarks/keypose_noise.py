@@ -1,6 +1,6 @@
 """Analysis: how much keypose error each task tolerates.
 
-    python benchmarks/keypose_noise.py [--tasks T1,T2] [--sigmas 0,0.005,0.01,0.02] [--episodes 50] [--out F]
+    python benchmarks/keypose_noise.py [--tasks T1,T2] [--sigmas 0,0.005,0.01,0.02] [--episodes 50] [--axes xyz] [--out F]
 
 A trained policy predicts each keypose's translation to within some error (RVT-2's heatmaps
 on 112 px views: a few millimetres to a couple of centimetres). This runs each task's expert
@@ -11,7 +11,8 @@ success once the task's success test holds after a keyframe, as the evaluation s
 says which tasks fail on accuracy a policy cannot reach in its budget, as opposed to failing
 on what it has learnt. Open loop is pessimistic: a policy in the loop sees where a pushed
 block went and can aim its next keyframes there. Physics only (no cameras); episodes and
-variations come from the same keys for every sigma. Writes JSON.
+variations come from the same keys for every sigma. `--axes` noises only some of the world
+axes (`xy`: the table plane, `z`: height), to tell which a task is sensitive to. Writes JSON.
 """
 
 from __future__ import annotations
@@ -34,15 +35,17 @@ from cpjax.sim.tasks import get_task  # noqa: E402
 CFG = rollout.RolloutConfig(render=False, record_wrist=False)
 
 
-def noisy_expert(world, task):
+def noisy_expert(world, task, axes: str = "xyz"):
     """Jitted (keys [E, 2], variations [E], sigma []) -> success [E]: the expert's keyframes,
-    each translation moved by N(0, sigma^2) per axis, executed open loop."""
+    each translation moved by N(0, sigma^2) along each of `axes`, executed open loop."""
+    mask = jnp.asarray([float(a in axes) for a in "xyz"])
 
     def one(key, variation, sigma):
         k_ep, k_noise = jax.random.split(key)
         st = rollout.reset(world, task, k_ep, variation)
         keyframes, n = task.expert(world, st.d, st.ep)
-        noisy = keyframes.at[:, :3].add(sigma * jax.random.normal(k_noise, (keyframes.shape[0], 3)))
+        noise = sigma * mask * jax.random.normal(k_noise, (keyframes.shape[0], 3))
+        noisy = keyframes.at[:, :3].add(noise)
         # The padding rows after the expert's n keyframes repeat its last one (a no-op move):
         # they repeat the last noisy one, so no extra moves are made.
         valid = jnp.arange(keyframes.shape[0]) < n
@@ -65,14 +68,18 @@ def main(argv=None):
     ap.add_argument("--sigmas", default="0,0.005,0.01,0.02")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--axes", default="xyz", help="the world axes that get noise: xyz, xy, z, ...")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    if not args.axes or set(args.axes) - set("xyz"):
+        ap.error(f"--axes {args.axes!r}: expected letters of xyz")
     sigmas = [float(s) for s in args.sigmas.split(",")]
-    res = {"device": jax.devices()[0].device_kind, "episodes": args.episodes, "sigmas_m": sigmas, "success": {}}
+    res = {"device": jax.devices()[0].device_kind, "episodes": args.episodes, "sigmas_m": sigmas, "axes": args.axes,
+           "success": {}}
     for name in args.tasks.split(","):
         task = get_task(name)
         world = task.world()
-        fn = noisy_expert(world, task)
+        fn = noisy_expert(world, task, args.axes)
         keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
         variations = jnp.arange(args.episodes, dtype=jnp.int32) % task.n_variations
         t0 = time.time()
