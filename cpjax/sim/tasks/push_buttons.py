@@ -26,6 +26,11 @@ CAP_Z = BASE_H + CAP_H + 0.002  # cap centre above the base centre
 TRAVEL = 0.012  # cap travel (m)
 PRESS_THRESHOLD = 0.005
 FINGERTIP_BELOW_TCP = 0.006  # closed fingertips reach 6 mm past the tool centre point
+# The expert aims its fingertips this far below the cap's top, 4 mm past the cap's travel: the
+# cap bottoms out, and a press aimed up to 11 mm higher still counts. Aimed 9 mm down (4 mm of
+# margin) the expert's success fell to 61% under 5 mm of height noise on its keyframes
+# (benchmarks/keypose_noise.py --axes z); a press aimed 1 cm lower still works (README).
+PRESS_DEPTH = TRAVEL + 0.004
 
 
 def _variation_colours() -> np.ndarray:
@@ -91,7 +96,7 @@ class PushButtons(base.Task):
         kfs = []
         for i in range(N_BUTTONS):
             top = ep.info.button_pos[i] + jnp.array([0.0, 0.0, CAP_Z + CAP_H])
-            press = top + jnp.array([0.0, 0.0, FINGERTIP_BELOW_TCP - 0.009])
+            press = top + jnp.array([0.0, 0.0, FINGERTIP_BELOW_TCP - PRESS_DEPTH])
             kfs += [base.keypose(top + jnp.array([0.0, 0.0, 0.08]), q, 0.0, 1.0),
                     base.keypose(press, q, 0.0, 1.0)]
         return base.pad_keyframes(kfs, 2 * ep.info.n, self.max_keyframes), 2 * ep.info.n
