@@ -164,13 +164,8 @@ def cmd_train(args) -> int:
     t_demos = time.time() - t0
     try:
         expert = data.demo_success(data_dir, tasks)
-        held = data.demo_counts(data_dir, tasks)
     except data.DataError as e:
         raise BadInput(str(e)) from None
-    short = {t: n for t, n in held.items() if n < cfg.train.episodes}
-    if short:
-        t, n = next(iter(short.items()))
-        raise BadInput(f"{data_dir}: {t!r} has {n} demos, fewer than train.episodes={cfg.train.episodes}")
     try:
         res = loop.train(cfg, data_dir, out, resume=args.resume)
     except (data.DataError, checkpoint.CheckpointError) as e:
@@ -184,7 +179,7 @@ def cmd_train(args) -> int:
               "expert_success": expert, "train_seconds": round(t_train, 1),
               "train_samples_per_second": round(res.samples_per_second, 1), "final_loss": res.last.get("total")}
     if cfg.train.val_episodes:
-        report["validation"] = _validate(res.state.params, cfg, data_dir, tasks, held, out)
+        report["validation"] = _validate(res.state.params, cfg, data_dir, tasks, out)
     if not args.no_eval:
         t_eval = time.time()
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
@@ -200,18 +195,14 @@ def cmd_train(args) -> int:
     return 0
 
 
-def _validate(params, cfg, data_dir, tasks, held, out):
+def _validate(params, cfg, data_dir, tasks, out):
     """Held-out keypose error (cpjax.train.validate) on the demos after the training ones:
-    validation.json and a table; the report's summary, or None when the dataset (--data) holds
-    no demos after them."""
+    validation.json and a table; the report's summary, or None (with a line saying why) when
+    the dataset (--data) holds none after them."""
     from cpjax.train import data, validate
     from cpjax.train.distributed import is_writer
 
     n = cfg.train.val_episodes
-    if any(held[t] < cfg.train.episodes + n for t in tasks):
-        sys.stderr.write(f"validation skipped: {data_dir} holds fewer than train.episodes + train.val_episodes = "
-                         f"{cfg.train.episodes + n} demos of some task\n")
-        return None
     t0 = time.time()
     try:  # training has just verified these shards' checksums
         val = validate.validate(params, cfg, data_dir, tasks, cfg.train.episodes, n, verify=False)

@@ -112,22 +112,6 @@ def demo_success(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, f
     return out
 
 
-def demo_counts(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, int]:
-    """{task: how many demos the dataset holds}, from its manifest. Raises DataError."""
-    from cpjax.sim import dataset
-
-    try:
-        m = dataset.load_manifest(root)
-    except dataset.DatasetError as e:
-        raise DataError(str(e)) from None
-    out = {}
-    for name in tasks:
-        if name not in m.get("tasks", {}):
-            raise DataError(f"{Path(root) / dataset.MANIFEST_NAME}: no demos of task {name!r}")
-        out[name] = int(m["tasks"][name]["episodes"])
-    return out
-
-
 def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int, text_vocab: int,
                  successful_only: bool = True, episodes: tuple[int, int] | None = None,
                  verify: bool = True) -> tuple[Samples, TaskIndex]:
@@ -142,21 +126,25 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     """
     from cpjax.sim import dataset
 
+    wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
+    try:
+        manifest = dataset.load_manifest(root)
+    except dataset.DatasetError as e:
+        raise DataError(str(e)) from None
     parts, starts, counts = [], [], []
     n = 0
     for t, name in enumerate(tasks):
-        wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
+        listed = manifest["tasks"].get(name, {}).get("fields", {})  # a missing task: load_task names it
+        missing = [f for f in wanted if f not in listed]
+        if listed and missing:
+            raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
         try:
-            listed = dataset.load_manifest(root)["tasks"].get(name, {}).get("fields", {})
-            missing = [f for f in wanted if f not in listed]
             # Only what a sample holds: the wrist-camera videos stay on disk (still checksummed).
-            d = None if (listed and missing) else dataset.load_task(root, name, verify=verify, fields=wanted)
+            d = dataset.load_task(root, name, verify=verify, fields=wanted)
         except dataset.DatasetError as e:
             raise DataError(str(e)) from None
         except (OSError, ValueError, KeyError) as e:
             raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
-        if d is None:
-            raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
         if episodes is not None:
             lo, hi = episodes
             held = len(d["success"])

@@ -222,6 +222,12 @@ def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(demos, tmp_path):
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(good.params))
 
 
+def test_training_on_more_demos_than_the_dataset_holds_is_refused(demos, tmp_path):
+    with pytest.raises(data.DataError, match="'push_buttons' has 2 demos, fewer than the 3 asked for"):
+        loop.train(tiny_config(episodes=3), demos, tmp_path, progress=False)
+    assert not (tmp_path / loop.METRICS_NAME).exists()
+
+
 def test_non_finite_demos_are_refused(tmp_path):
     bad = write_demos(tmp_path / "nan", nan=True)
     with pytest.raises(data.DataError, match="non-finite values in 'action'"):
@@ -249,7 +255,6 @@ def test_samples_take_a_range_of_demos(demos):
     np.testing.assert_array_equal(part.action, full.action[[3, 4, 5, 9, 10, 11]])
     with pytest.raises(data.DataError, match="'push_buttons' has 2 demos, fewer than the 3 asked for"):
         data.load_samples(demos, ("push_buttons",), 16, 1024, episodes=(0, 3))
-    assert data.demo_counts(demos, ("push_buttons", "stack_blocks")) == {"push_buttons": 2, "stack_blocks": 2}
 
 
 def test_rotation_error_is_up_to_the_yaw_symmetry():
