@@ -33,8 +33,9 @@ def test_tiny_pipeline_learns_push_buttons(run):
     # An untrained policy succeeds in none of these 10 episodes: its first keypose is
     # unreachable in every one (measured: 10 failed actions at step 1); one success in ten is
     # a threshold only learning clears. This preset scored 3 / 10 and 4 / 10 in development
-    # runs (and 2 / 10 with twice the steps), so a pass is not luck and a fail is unlikely
-    # to be (0 / 10 at a true rate of 0.3 has probability 0.03).
+    # runs (and 2 / 10 with twice the steps), and 6 / 10 once the expert pressed deeper, so a
+    # pass is not luck and a fail is unlikely to be (0 / 10 at a true rate of 0.3 has
+    # probability 0.03).
     assert report["success"]["push_buttons"] >= 1 / 10, report
     # The fraction of the 40 demos whose expert succeeded, read back from the shards: the
     # expert's own rate is 100 of 100 on this preset (README), so one failure at most here.
@@ -42,7 +43,7 @@ def test_tiny_pipeline_learns_push_buttons(run):
     assert (base / "run" / "results.md").exists() and (base / "run" / "checkpoint" / "meta.json").exists()
     # Validation on the 8 held-out demos (2 to 6 keyframes each): every keyframe was scored.
     # The presses (odd keyframes: straight down from the hover pose the policy sees the hand
-    # at) are the easy part: a development run put all 13 within 1 cm (median 2.2 mm), while
+    # at) are the easy part: the README's run put 12 of 13 within 1 cm (medians under 3 mm), while
     # an untrained policy's points land anywhere in the 1 m scene; the hovers (even keyframes)
     # need the right colour, which this preset mostly gets wrong.
     val = json.loads((base / "run" / "validation.json").read_text())["push_buttons"]
