@@ -91,7 +91,8 @@ class PushButtons(base.Task):
         return jnp.asarray(world.home_qpos), base.Episode(variation, body_pos, rgba, info)
 
     def expert(self, world, d, ep):
-        """Per button: above it with the gripper closed, then straight down onto the cap."""
+        """Per button: above it with the gripper closed, then straight down onto the cap, the
+        fingertips aimed PRESS_DEPTH into it (past its travel: the cap bottoms out)."""
         q = base.top_down_quat(0.0)
         kfs = []
         for i in range(N_BUTTONS):
