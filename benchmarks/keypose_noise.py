@@ -78,8 +78,11 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if not args.axes or set(args.axes) - set("xyz"):
         ap.error(f"--axes {args.axes!r}: expected letters of xyz")
-    sigmas = [float(s) for s in args.sigmas.split(",")]
-    shifts = None if args.z_shifts is None else [float(x) for x in args.z_shifts.split(",")]
+    try:
+        sigmas = [float(s) for s in args.sigmas.split(",")]
+        shifts = None if args.z_shifts is None else [float(x) for x in args.z_shifts.split(",")]
+    except ValueError as e:
+        ap.error(f"--sigmas and --z-shifts take comma-separated metres ({e})")
     res = {"device": jax.devices()[0].device_kind, "episodes": args.episodes, "success": {},
            **({"sigmas_m": sigmas, "axes": args.axes} if shifts is None else {"z_shifts_m": shifts})}
     for name in args.tasks.split(","):
