@@ -127,6 +127,8 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     from cpjax.sim import dataset
 
     wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
+    if episodes is not None and not 0 <= episodes[0] < episodes[1]:
+        raise DataError(f"{root}: demos {episodes[0]}..{episodes[1] - 1} is not a range of demos")
     try:
         manifest = dataset.load_manifest(root)
     except dataset.DatasetError as e:
@@ -138,6 +140,10 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         missing = [f for f in wanted if f not in listed]
         if listed and missing:
             raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
+        held = manifest["tasks"].get(name, {}).get("episodes", 0)
+        if listed and episodes is not None and held < episodes[1]:  # refused before reading any shard
+            lo, hi = episodes
+            raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
         try:
             # Only what a sample holds: the wrist-camera videos stay on disk (still checksummed).
             d = dataset.load_task(root, name, verify=verify, fields=wanted)
@@ -146,13 +152,7 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         except (OSError, ValueError, KeyError) as e:
             raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
         if episodes is not None:
-            lo, hi = episodes
-            held = len(d["success"])
-            if not 0 <= lo < hi:
-                raise DataError(f"{root}: demos {lo}..{hi - 1} of {name!r} is not a range of demos")
-            if held < hi:
-                raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
-            d = {k: v[lo:hi] for k, v in d.items()}
+            d = {k: v[episodes[0]:episodes[1]] for k, v in d.items()}
         k = d["action"].shape[1]
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:
