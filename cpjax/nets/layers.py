@@ -108,8 +108,15 @@ def init_mlp(key: jax.Array, d: int, hidden: int) -> MLP:
 
 
 def mlp(p: MLP, x: jax.Array) -> jax.Array:
-    """GEGLU MLP, [..., D] -> [..., D]."""
-    a, gate = jnp.split(linear(p.w1, x), 2, axis=-1)
+    """GEGLU MLP, [..., D] -> [..., D].
+
+    The two halves of W1 are two matmuls rather than one split after the matmul: the backward
+    of a split concatenates the halves' cotangents into one [..., 2 H] buffer before the input
+    gradient's matmul (at the paper's sizes a 411 MB copy a layer at batch 64), where two
+    matmuls add their input gradients instead."""
+    h = p.w2.w.shape[0]
+    a = linear(Linear(p.w1.w[:, :h], p.w1.b[:h]), x)
+    gate = linear(Linear(p.w1.w[:, h:], p.w1.b[h:]), x)
     return linear(p.w2, a * jax.nn.gelu(gate))
 
 

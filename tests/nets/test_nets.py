@@ -174,7 +174,9 @@ def _fit(cfg, targets_uv, steps=150):
         h = mvt.mvt(p, views, proprio, lang, mask, cfg).heatmap
         return jnp.mean(soft_cross_entropy(h.reshape(2, 3, -1), tgt.reshape(2, 3, -1))), h
 
-    opt = optim.lamb(2e-2, stacked=layers.stacked_flags(p))
+    # Cosine decay to zero: the fit settles into its minimum instead of ending on a step of a
+    # constant-rate walk, so the end state does not hang on float-level details of the net.
+    opt = optim.lamb(optim.warmup_cosine(2e-2, 0, steps), stacked=layers.stacked_flags(p))
 
     @jax.jit
     def step(p, s):
