@@ -141,6 +141,19 @@ def test_remat_changes_memory_not_gradients():
     assert saved[True] < 0.5 * saved[False], saved
 
 
+def test_geglu_is_the_split_matmul_and_its_backward_concatenates_nothing():
+    # Two matmuls on W1's halves are the one matmul split, and their backward adds the two
+    # input gradients where a split's backward would first concatenate the halves'
+    # cotangents into a [..., 2 H] buffer (at the paper's sizes 411 MB a layer at batch 64).
+    p = layers.init_mlp(KEY, 16, 32)
+    x = jax.random.normal(jax.random.PRNGKey(1), (4, 8, 16))
+    a, gate = jnp.split(layers.linear(p.w1, x), 2, axis=-1)
+    np.testing.assert_allclose(layers.mlp(p, x), layers.linear(p.w2, a * jax.nn.gelu(gate)), rtol=1e-5, atol=1e-6)
+    grad_x = jax.jit(jax.grad(lambda x: jnp.sum(layers.mlp(p, x) ** 2)))
+    hlo = grad_x.lower(x).compile().as_text()
+    assert not [ln for ln in hlo.splitlines() if "concatenate(" in ln and "[4,8,64]" in ln], hlo
+
+
 def test_rotation_heads_are_autoregressive():
     # y's logits depend on x's bin, z's on x's and y's: teacher forcing with other bins
     # changes y and z but never x.
