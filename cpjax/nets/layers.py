@@ -30,7 +30,7 @@ class Norm(NamedTuple):
 
 
 class MLP(NamedTuple):
-    """GEGLU feed-forward: x -> W2 (gelu(x W1a) * (x W1b))."""
+    """GEGLU feed-forward: x -> W2 ((x W1a) * gelu(x W1b)), W1 = [W1a | W1b]."""
 
     w1: Linear  # [D, 2 H]
     w2: Linear  # [H, D]
@@ -113,7 +113,8 @@ def mlp(p: MLP, x: jax.Array) -> jax.Array:
     The two halves of W1 are two matmuls rather than one split after the matmul: the backward
     of a split concatenates the halves' cotangents into one [..., 2 H] buffer before the input
     gradient's matmul (at the paper's sizes a 411 MB copy a layer at batch 64), where two
-    matmuls add their input gradients instead."""
+    matmuls add their input gradients instead: 1.03x to 1.04x the paper-size train step on an
+    H200 (README, "Benchmarks")."""
     h = p.w2.w.shape[0]
     a = linear(Linear(p.w1.w[:, :h], p.w1.b[:h]), x)
     gate = linear(Linear(p.w1.w[:, h:], p.w1.b[h:]), x)
