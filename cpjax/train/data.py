@@ -136,11 +136,12 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     parts, starts, counts = [], [], []
     n = 0
     for t, name in enumerate(tasks):
-        listed = manifest["tasks"].get(name, {}).get("fields", {})  # a missing task: load_task names it
+        entry = manifest["tasks"].get(name, {})  # a missing task: load_task names it
+        listed = entry.get("fields", {})
         missing = [f for f in wanted if f not in listed]
         if listed and missing:
             raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
-        held = manifest["tasks"].get(name, {}).get("episodes", 0)
+        held = entry.get("episodes", 0)
         if listed and episodes is not None and held < episodes[1]:  # refused before reading any shard
             lo, hi = episodes
             raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
