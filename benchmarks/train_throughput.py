@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import statistics
 import sys
 import time
@@ -97,40 +98,95 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
         task=np.zeros(n, np.int32))
 
 
-def kernel_table(trace_dir: Path, top: int = 40) -> list[dict]:
-    """Device time by kernel name, summed over a `jax.profiler` trace's perfetto JSON: the
-    kernels of the GPU streams (events with a duration on a thread whose name says stream),
-    largest first."""
+SCOPES = ("prepare", "optimizer", "text", "heads", "patchify", "within_view", "joint", "upsample")
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name, spelt as XLA names its kernels ('.' and '-' as '_') -> the op_name
+    metadata (JAX's scopes) of that instruction in a compiled module's text."""
+    out = {}
+    for m in re.finditer(r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?op_name="([^"]*)"', hlo_text, re.M):
+        out[re.sub(r"[.\-]", "_", m.group(1))] = m.group(2)
+    return out
+
+
+def kernel_kind(name: str) -> str:
+    n = name.lower()
+    for kind, keys in (("attention", ("sdpa", "flash", "fmha", "fort_native")), ("copy", ("memcpy", "memset")),
+                       ("gemm", ("gemm", "xmma", "nvjet", "cutlass", "cublas", "matmul", "triton_dot")),
+                       ("conv", ("conv", "implicit_", "winograd")), ("reduce", ("reduce", "reduction")),
+                       ("fusion", ("fusion",))):
+        if any(k in n for k in keys):
+            return kind
+    return "other"
+
+
+def op_scope(op_name: str) -> tuple[str, str]:
+    """(where, pass) of an op_name: where = stage1/stage2 and the innermost of SCOPES named
+    in it ("loss" if none); pass = backward under a transpose, else forward."""
+    stage = next((s for s in ("stage1", "stage2") if s in op_name), "")
+    inner = [s for s in SCOPES if re.search(rf"\b{s}\b", op_name)]
+    where = "/".join(x for x in (stage, inner[-1] if inner else ("" if stage else "loss")) if x)
+    return where or "loss", "backward" if "transpose(" in op_name else "forward"
+
+
+def kernel_table(trace_dir: Path, hlo_text: str = "", top: int = 60) -> dict:
+    """Device time summed over a `jax.profiler` trace's perfetto JSON, for the kernels of the
+    GPU streams (events with a duration on a thread whose name says stream): by kernel name,
+    largest first, each with the JAX op it comes from (the event's hlo_op, or its own name,
+    looked up in `hlo_text`, the compiled step), and summed by kind (GEMM, attention, ...) and
+    by where in the step (stage, scope, forward or backward)."""
     import gzip
 
     files = sorted(trace_dir.rglob("*.trace.json.gz"))
     if not files:
-        return []
+        return {"kernels": []}
     ev = json.loads(gzip.decompress(files[-1].read_bytes()))
     ev = ev["traceEvents"] if isinstance(ev, dict) else ev
     names = {(e.get("pid"), e.get("tid")): e.get("args", {}).get("name", "") for e in ev
              if e.get("ph") == "M" and e.get("name") == "thread_name"}
-    total: dict[str, float] = {}
+    ops = hlo_op_names(hlo_text) if hlo_text else {}
+    total: dict[str, list] = {}
+    args_seen: set[str] = set()
     for e in ev:
         if e.get("ph") == "X" and "stream" in names.get((e.get("pid"), e.get("tid")), "").lower():
-            total[e["name"]] = total.get(e["name"], 0.0) + float(e.get("dur", 0.0))
+            args = e.get("args", {})
+            args_seen.update(args)
+            hlo = str(args.get("hlo_op", "")) or e["name"]
+            row = total.setdefault(e["name"], [0.0, 0, ops.get(re.sub(r"[.\-]", "_", hlo), "")])
+            row[0] += float(e.get("dur", 0.0))
+            row[1] += 1
     if not total:  # an unfamiliar trace layout: say which threads it has
-        return [{"kernel": f"(no stream threads; threads: {sorted(set(names.values()))[:30]})", "us": 0.0}]
-    rows = sorted(total.items(), key=lambda kv: -kv[1])
-    return [{"kernel": k[:160], "us": round(v, 1)} for k, v in rows[:top]] + [
-        {"kernel": "(all kernels)", "us": round(sum(total.values()), 1)}]
+        return {"kernels": [{"kernel": f"(no stream threads; threads: {sorted(set(names.values()))[:30]})", "us": 0.0}]}
+    by_kind: dict[str, float] = {}
+    by_where: dict[str, float] = {}
+    rows = []
+    for k, (us, calls, op) in sorted(total.items(), key=lambda kv: -kv[1][0]):
+        where, pas = op_scope(op) if op else ("(unmapped)", "")
+        kind = kernel_kind(k)
+        by_kind[kind] = by_kind.get(kind, 0.0) + us
+        by_where[f"{where} {pas}".strip()] = by_where.get(f"{where} {pas}".strip(), 0.0) + us
+        rows.append({"kernel": k[:120], "us": round(us, 1), "calls": calls, "kind": kind, "where": where,
+                     "pass": pas, "op": op[-160:]})
+    srt = lambda d: {k: round(v, 1) for k, v in sorted(d.items(), key=lambda kv: -kv[1])}  # noqa: E731
+    return {"all_kernels_us": round(sum(r[0] for r in total.values()), 1), "by_kind_us": srt(by_kind),
+            "by_where_us": srt(by_where), "event_args": sorted(args_seen)[:20], "kernels": rows[:top]}
 
 
 def profile_steps(step, state, samples, index, steps: int = 3):
     """(state, kernel time table) of `steps` more calls of a compiled train step, traced."""
     import tempfile
 
+    try:  # the compiled step's text names each kernel's op (a persistent-cache hit, not a compile)
+        hlo = step.lower(state, samples, index).compile().as_text()
+    except Exception:  # noqa: BLE001  the table still has the kernel names
+        hlo = ""
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
             for _ in range(steps):
                 state, _ = step(state, samples, index)
             jax.block_until_ready(state)
-        return state, kernel_table(Path(tmp))
+        return state, kernel_table(Path(tmp), hlo)
 
 
 def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True, profile: bool = False) -> dict:

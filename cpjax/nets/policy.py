@@ -89,11 +89,17 @@ def forward_train(params: PolicyParams, views1, views2, proprio, tokens, mask, u
                   cfg: NetConfig) -> TrainOut:
     """Both stages with teacher forcing. views [B, 3, S, S, 10]; uv2 [B, 3, 2] the true point's
     pixels in stage 2's views; rot_bins [B, 3] the true bins."""
-    lang = encode(params, tokens, mask, cfg)
-    o1 = mvt.mvt(params.stage1, views1, proprio, lang, mask, cfg)
-    o2 = mvt.mvt(params.stage2, views2, proprio, lang, mask, cfg)
-    pooled = headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch)
-    return TrainOut(o1.heatmap, o2.heatmap, headlib.heads(params.heads, pooled, cfg, rot_bins))
+    # The named scopes label the profiler's kernels (benchmarks/train_throughput.py --profile).
+    with jax.named_scope("text"):
+        lang = encode(params, tokens, mask, cfg)
+    with jax.named_scope("stage1"):
+        o1 = mvt.mvt(params.stage1, views1, proprio, lang, mask, cfg)
+    with jax.named_scope("stage2"):
+        o2 = mvt.mvt(params.stage2, views2, proprio, lang, mask, cfg)
+    with jax.named_scope("heads"):
+        pooled = headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch)
+        head = headlib.heads(params.heads, pooled, cfg, rot_bins)
+    return TrainOut(o1.heatmap, o2.heatmap, head)
 
 
 def _point(cams, heat):

@@ -135,16 +135,18 @@ def make_train_step(cfg, mesh, params):
 
     def step(state: TrainState, samples: data.Samples, index: data.TaskIndex):
         key, k_draw, k_prep = jax.random.split(state.key, 3)
-        idx = data.draw(k_draw, index, bsz)
-        batch = jax.lax.with_sharding_constraint(data.gather(samples, idx), batch_sharding(mesh))
-        prep = jax.vmap(lambda k, s: prepare_one(k, s, cfg))(jax.random.split(k_prep, bsz), batch)
+        with jax.named_scope("prepare"):  # the scopes label the profiler's kernels
+            idx = data.draw(k_draw, index, bsz)
+            batch = jax.lax.with_sharding_constraint(data.gather(samples, idx), batch_sharding(mesh))
+            prep = jax.vmap(lambda k, s: prepare_one(k, s, cfg))(jax.random.split(k_prep, bsz), batch)
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, prep, cfg)
-        updates, opt_state = opt.update(grads, state.opt_state, state.params)
-        params = optim.apply_updates(state.params, updates)
-        grad_norm = optim.global_norm(grads)
-        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
-        new = keep(TrainState(params, opt_state, state.step + 1, key), state)
+        with jax.named_scope("optimizer"):
+            updates, opt_state = opt.update(grads, state.opt_state, state.params)
+            params = optim.apply_updates(state.params, updates)
+            grad_norm = optim.global_norm(grads)
+            finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
+            new = keep(TrainState(params, opt_state, state.step + 1, key), state)
         metrics = dict(metrics, grad_norm=grad_norm, finite=finite, lr=lr(state.step))
         return new, metrics
 
