@@ -170,17 +170,24 @@ def init_blocks(key: jax.Array, n: int, d: int, heads: int, head_dim: int, mlp_r
 
 
 def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, remat: bool = False,
-           kv_len: jax.Array | None = None, impl: str = "xla") -> jax.Array:
-    """Apply stacked blocks in sequence with `lax.scan` (compile time flat in depth).
-    [B, T, D] -> [B, T, D]. mask, kv_len, impl: as `attention`'s. remat: recompute each
-    block's activations in the backward pass (only the block inputs are stored)."""
+           kv_len: jax.Array | None = None, impl: str = "xla", scan: bool = True) -> jax.Array:
+    """Apply stacked blocks in sequence, [B, T, D] -> [B, T, D]. mask, kv_len, impl: as
+    `attention`'s. remat: recompute each block's activations in the backward pass (only the
+    block inputs are stored). scan: one `lax.scan` over the layer axis (compile time flat in
+    depth); False unrolls it into a Python loop over the layers, the same function, whose
+    stored activations (without remat) are buffers of their own rather than slices of
+    scan's stacked outputs."""
 
     def body(x, bp):
         x = x + attention(bp.attn, layer_norm(bp.norm1, x), heads, mask, kv_len, impl)
         x = x + mlp(bp.mlp, layer_norm(bp.norm2, x))
         return x, None
 
-    x, _ = jax.lax.scan(jax.checkpoint(body) if remat else body, x, p)
+    body = jax.checkpoint(body) if remat else body
+    if scan:
+        return jax.lax.scan(body, x, p)[0]
+    for i in range(jax.tree.leaves(p)[0].shape[0]):
+        x = body(x, jax.tree.map(lambda a: a[i], p))[0]
     return x
 
 

@@ -50,6 +50,12 @@ class NetConfig:
     # instead of storing their activations: at the paper's sizes the stored activations are
     # about 2 GB a sample without it (XLA's count on the CPU, batch 4) and 0.7 with blocks alone.
     remat: bool = True
+    # With remat on, whether the transformer blocks are recomputed too (False: only the stem
+    # is; the blocks' activations, about 0.4 GB a sample at the paper's sizes in bf16, are
+    # stored, and the backward runs no second forward of them).
+    remat_blocks: bool = True
+    # Blocks as one lax.scan over layers (True) or a Python loop (see layers.blocks).
+    scan_blocks: bool = True
     # Attention: "auto" (cuDNN's fused attention on a GPU in bf16, else XLA's), "xla", "cudnn".
     attention: str = "auto"
 
@@ -142,8 +148,8 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
     with jax.named_scope("within_view"):
-        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat,
-                          impl=cfg.attention).reshape(b, v * g * g, -1)
+        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat and cfg.remat_blocks,
+                          impl=cfg.attention, scan=cfg.scan_blocks).reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
         # Views first, then language: the language padding is then a suffix of the sequence,
         # which both attention implementations take as a key length (attention has no
@@ -151,7 +157,8 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         n_view = v * g * g
         xl = jnp.concatenate([x, layers.linear(p.lang, lang.astype(dt))], axis=1)  # [B, V*N + L, D]
         kv_len = n_view + jnp.sum(lang_mask, axis=-1, dtype=jnp.int32)
-        x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=cfg.remat, kv_len=kv_len, impl=cfg.attention)[:, :n_view]
+        x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=cfg.remat and cfg.remat_blocks, kv_len=kv_len,
+                          impl=cfg.attention, scan=cfg.scan_blocks)[:, :n_view]
         x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
     with jax.named_scope("upsample"):
         low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]

@@ -20,10 +20,10 @@ import numpy as np
 from cpjax.nets import text
 
 SCHEMA = 1
-# Fields that may differ between a checkpoint and the run that resumes it (net.remat changes
-# only what the backward pass stores, net.attention only how attention is computed; neither
-# the function nor the parameters).
-RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat", "net.attention")
+# Fields that may differ between a checkpoint and the run that resumes it (net.remat and
+# net.remat_blocks change only what the backward pass stores, net.attention and
+# net.scan_blocks only how the same function is computed; none the parameters).
+RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat", "net.attention", "net.scan_blocks")
 
 
 class CheckpointError(ValueError):

@@ -120,25 +120,30 @@ def test_mvt_heads_and_policy_shapes():
     np.testing.assert_allclose(o2.heatmap, o.heatmap, atol=1e-5)
 
 
-def test_remat_changes_memory_not_gradients():
-    # Recomputing the stem and the blocks in the backward pass is the same function: the same
-    # gradients to float rounding, while XLA stores fewer activations.
-    params = policy.init_policy(KEY, CFG)
+def test_remat_and_unrolled_blocks_change_memory_not_gradients():
+    # Recomputing the stem and the blocks in the backward pass, the stem alone, or running the
+    # blocks as a Python loop instead of a scan is the same function: the same gradients to
+    # float rounding, while XLA stores fewer activations the more is recomputed.
+    cfg = dataclasses.replace(CFG, depth_view=2, depth_joint=2)
+    params = policy.init_policy(KEY, cfg)
     views, proprio, tok, mask = _inputs()
-    lang = policy.encode(params, tok, mask, CFG)
+    lang = policy.encode(params, tok, mask, cfg)
+    variants = {"none": dict(remat=False), "all": dict(remat=True), "stem": dict(remat=True, remat_blocks=False),
+                "none_loop": dict(remat=False, scan_blocks=False), "all_loop": dict(remat=True, scan_blocks=False)}
 
-    def loss(p, cfg):
-        return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, cfg).heatmap ** 2)
+    def loss(p, name):
+        return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, dataclasses.replace(cfg, **variants[name])).heatmap ** 2)
 
-    grads = {r: jax.jit(jax.grad(lambda p: loss(p, dataclasses.replace(CFG, remat=r))))(params.stage1)
-             for r in (False, True)}
-    for a, b in zip(jax.tree.leaves(grads[False]), jax.tree.leaves(grads[True])):
-        a, b = np.asarray(a), np.asarray(b)
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(a).max())
+    grads = {r: jax.jit(jax.grad(lambda p: loss(p, r)))(params.stage1) for r in variants}
+    for r in variants:
+        for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads[r])):
+            a, b = np.asarray(a), np.asarray(b)
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(a).max(), err_msg=r)
     # The residuals a backward pass keeps are the leaves of the vjp closure.
-    saved = {r: sum(x.size for x in jax.tree.leaves(jax.vjp(lambda p: loss(p, dataclasses.replace(CFG, remat=r)),
-                                                            params.stage1)[1])) for r in (False, True)}
-    assert saved[True] < 0.5 * saved[False], saved
+    saved = {r: sum(x.size for x in jax.tree.leaves(jax.vjp(lambda p: loss(p, r), params.stage1)[1]))
+             for r in variants}
+    assert saved["all"] < 0.5 * saved["none"] and saved["all"] < saved["stem"] < saved["none"], saved
+    assert saved["all_loop"] == saved["all"], saved
 
 
 def test_geglu_is_the_split_matmul_and_its_backward_concatenates_nothing():
