@@ -51,8 +51,10 @@ class NetConfig:
     # about 2 GB a sample without it (XLA's count on the CPU, batch 4) and 0.7 with blocks alone.
     remat: bool = True
     # With remat on, whether the transformer blocks are recomputed too (False: only the stem
-    # is; the blocks' activations, about 0.4 GB a sample at the paper's sizes in bf16, are
-    # stored, and the backward runs no second forward of them).
+    # is; the blocks' activations are stored, and the backward runs no second forward of
+    # them). At the paper's sizes in bf16 the backward's residuals are 0.07 GB a sample with
+    # both recomputed, 0.56 with the stem alone, 0.80 with neither (the vjp's residuals at
+    # batch 2 on the CPU).
     remat_blocks: bool = True
     # Blocks as one lax.scan over layers (True) or a Python loop (see layers.blocks).
     scan_blocks: bool = True
