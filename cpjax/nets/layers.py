@@ -102,6 +102,37 @@ def group_norm(p: Norm, x: jax.Array, groups: int, eps: float = 1e-5) -> jax.Arr
     return y.astype(x.dtype)
 
 
+def pointwise_group_norm(pc: Conv, pn: Norm, x: jax.Array, groups: int, eps: float = 1e-5) -> jax.Array:
+    """`group_norm(pn, conv(pc, x), groups)` for a 1x1 convolution `pc`, [B, H, W, C_in] ->
+    [B, H, W, C], computed without the convolution's full-size output.
+
+    A 1x1 convolution is affine in each pixel, so each output channel's mean and variance over
+    an image follow from the input channels' mean and covariance (C_in x C_in, cheap for
+    few input channels) through the weights, and the convolution and the normalisation fold
+    into one affine map an image: x - mean(x) through per-image weights and bias. Where C_in
+    is much smaller than C (the stem's 10 view channels into 64) this reads the input twice
+    and writes the output once, where the convolution then the norm write, read and reread
+    the C-channel tensor (and their backward does as much again). Statistics in float32; the
+    output in x's dtype. The same function to float rounding (tests/nets)."""
+    b, h, w, ci = x.shape
+    c = pc.w.shape[-1]
+    x32 = x.astype(jnp.float32).reshape(b, h * w, ci)
+    m = jnp.mean(x32, axis=1)  # [B, C_in]
+    xc = x32 - m[:, None]
+    cov = jnp.einsum("bpi,bpj->bij", xc, xc) / (h * w)  # [B, C_in, C_in]
+    wt = pc.w.reshape(ci, c).astype(jnp.float32)
+    mean_c = m @ wt + pc.b.astype(jnp.float32)  # [B, C]: each output channel's mean
+    var_c = jnp.einsum("bij,ic,jc->bc", cov, wt, wt)  # and its variance about that mean
+    mg = mean_c.reshape(b, groups, c // groups)
+    mu = jnp.mean(mg, axis=-1, keepdims=True)  # a group's mean, then its variance (total variance)
+    var = jnp.mean(var_c.reshape(b, groups, c // groups) + jnp.square(mg - mu), axis=-1, keepdims=True)
+    inv = (jax.lax.rsqrt(var + eps) * jnp.ones_like(mg)).reshape(b, c) * pn.scale.astype(jnp.float32)  # [B, C]
+    w_img = wt[None] * inv[:, None, :]  # [B, C_in, C]
+    b_img = (mg - mu).reshape(b, c) * inv + pn.bias.astype(jnp.float32)  # [B, C]
+    y = jnp.einsum("bpi,bic->bpc", xc.astype(x.dtype), w_img.astype(x.dtype)) + b_img[:, None].astype(x.dtype)
+    return y.reshape(b, h, w, c)
+
+
 def init_mlp(key: jax.Array, d: int, hidden: int) -> MLP:
     k1, k2 = jax.random.split(key)
     return MLP(init_linear(k1, d, 2 * hidden), init_linear(k2, hidden, d))

@@ -125,8 +125,10 @@ class MVTOut(NamedTuple):
 
 
 def _stem(p: MVTParams, x: jax.Array, patch: int) -> jax.Array:
-    """Full-resolution pixels [N, S, S, 10] -> patch features [N, g, g, C]."""
-    x = jax.nn.gelu(layers.group_norm(p.inp_norm, layers.conv(p.inp, x), groups=4))
+    """Full-resolution pixels [N, S, S, 10] -> patch features [N, g, g, C]: 1x1 conv, group
+    norm, GELU (without the conv's full-resolution output: `layers.pointwise_group_norm`),
+    then the p x p patch conv, group norm, GELU."""
+    x = jax.nn.gelu(layers.pointwise_group_norm(p.inp, p.inp_norm, x, groups=4))
     x = layers.conv(p.patch, x, stride=patch, padding="VALID")
     return jax.nn.gelu(layers.group_norm(p.patch_norm, x, groups=4))
 

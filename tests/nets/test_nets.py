@@ -120,6 +120,33 @@ def test_mvt_heads_and_policy_shapes():
     np.testing.assert_allclose(o2.heatmap, o.heatmap, atol=1e-5)
 
 
+def test_pointwise_group_norm_is_the_conv_then_the_norm():
+    # The stem's 1x1 conv + group norm from the input's moments is the conv followed by the
+    # norm: equal in float32 (values, and gradients for the weights and the norm), and in
+    # bf16 no farther from the float32 result than the two-step form in bf16 is.
+    k = jax.random.split(KEY, 4)
+    pc = layers.Conv(layers.init_conv(k[0], 1, 10, 64).w, jax.random.normal(k[3], (64,)))
+    pn = layers.Norm(1 + 0.1 * jax.random.normal(k[1], (64,)), 0.1 * jax.random.normal(k[2], (64,)))
+    x = jax.random.uniform(k[2], (3, 16, 16, 10)) * jnp.arange(1, 11) + 2.0  # channels of unlike scales, off zero
+
+    def two_step(pc, pn, x):
+        return layers.group_norm(pn, layers.conv(pc, x), groups=4)
+
+    def folded(pc, pn, x):
+        return layers.pointwise_group_norm(pc, pn, x, groups=4)
+
+    ref = two_step(pc, pn, x)
+    np.testing.assert_allclose(folded(pc, pn, x), ref, atol=1e-5)
+    tgt = jax.random.normal(k[0], ref.shape)
+    g_ref, g_new = (jax.grad(lambda a, b, f=f: jnp.sum(jnp.sin(f(a, b, x)) * tgt), argnums=(0, 1))(pc, pn)
+                    for f in (two_step, folded))
+    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_new)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4 * np.abs(a).max())
+    lo = [layers.cast(t, jnp.bfloat16) for t in (pc, pn, x)]
+    err_two, err_new = (float(jnp.max(jnp.abs(f(*lo).astype(jnp.float32) - ref))) for f in (two_step, folded))
+    assert err_new <= 1.1 * err_two, (err_new, err_two)
+
+
 def test_remat_and_unrolled_blocks_change_memory_not_gradients():
     # Recomputing the stem and the blocks in the backward pass, the stem alone, or running the
     # blocks as a Python loop instead of a scan is the same function: the same gradients to
