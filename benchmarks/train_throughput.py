@@ -267,6 +267,10 @@ def main(argv=None):
     ap.add_argument("--profile", type=int, default=0, metavar="BATCH",
                     help="at this one of --batches, also trace 3 steps and write device time by kernel")
     args = ap.parse_args(argv)
+    if args.profile:  # the profile's second compile of the step (for its text) is then a cache hit
+        from cpjax._cache import enable_compile_cache
+
+        enable_compile_cache()
     cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
     dev = jax.devices()[0]
     res = {"device": dev.device_kind, "devices": jax.device_count(), "jax": jax.__version__, "config": cfg.name,
