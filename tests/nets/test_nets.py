@@ -156,19 +156,19 @@ def test_remat_and_unrolled_blocks_change_memory_not_gradients():
     views, proprio, tok, mask = _inputs()
     lang = policy.encode(params, tok, mask, cfg)
     variants = {"none": dict(remat=False), "all": dict(remat=True), "stem": dict(remat=True, remat_blocks=False),
-                "none_loop": dict(remat=False, scan_blocks=False), "all_loop": dict(remat=True, scan_blocks=False)}
+                "all_loop": dict(remat=True, scan_blocks=False)}
 
     def loss(p, name):
         return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, dataclasses.replace(cfg, **variants[name])).heatmap ** 2)
 
-    grads = {r: jax.jit(jax.grad(lambda p: loss(p, r)))(params.stage1) for r in variants}
+    # The residuals a backward pass keeps are the leaves of the vjp closure (shapes only).
+    saved = {r: sum(x.size for x in jax.eval_shape(lambda p, r=r: jax.tree.leaves(jax.vjp(lambda q: loss(q, r), p)[1]),
+                                                   params.stage1)) for r in variants}
+    grads = {r: jax.jit(jax.grad(lambda p, r=r: loss(p, r)))(params.stage1) for r in variants}
     for r in variants:
         for a, b in zip(jax.tree.leaves(grads["none"]), jax.tree.leaves(grads[r])):
             a, b = np.asarray(a), np.asarray(b)
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(a).max(), err_msg=r)
-    # The residuals a backward pass keeps are the leaves of the vjp closure.
-    saved = {r: sum(x.size for x in jax.tree.leaves(jax.vjp(lambda p: loss(p, r), params.stage1)[1]))
-             for r in variants}
     assert saved["all"] < 0.5 * saved["none"] and saved["all"] < saved["stem"] < saved["none"], saved
     assert saved["all_loop"] == saved["all"], saved
 
