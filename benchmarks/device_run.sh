@@ -8,6 +8,7 @@
 #     overrides comma-joined; default XLA's attention, cuDNN's, cuDNN's without remat) -> train_vN.json;
 #   attncheck: gpu_small's outputs and gradients with cuDNN's attention against XLA's (and bf16 against float32);
 #   optim: LAMB at 72M parameters;  render: point-cloud views;  train / eval: policy throughput;
+#   stem: the full-resolution stem folded against conv-then-norm (paper and gpu_small sizes, batch 64);
 #   eval18: the evaluation sweep over all 18 tasks (25 episodes x 3 seeds each, untrained policy);
 #   tasks: every registered task's expert, 100 episodes each, in one generate command;
 #   pipeline: `python -m cpjax.train --config gpu_small` end to end (PIPELINE_ARGS: more flags;
@@ -38,6 +39,7 @@ for job in "$@"; do
     demos) python3 benchmarks/sim_throughput.py --out "$OUT/demos.json" --sections demos 2>&1 | grep -v -i warp | tee "$OUT/demos.log" ;;
     attncheck) timeout 200 python3 benchmarks/attention_check.py --out "$OUT/attention_check.json" 2>&1 | grep -v -i warp | tail -3 ;;
     optim) python3 benchmarks/optim.py --out "$OUT/optim.json" 2>&1 | tail -5 ;;
+    stem) for c in paper gpu_small; do timeout 150 python3 benchmarks/stem_traffic.py --config $c --batch 64 --out "$OUT/stem_$c.json" 2>&1 | tail -2; done ;;
     render) timeout 200 python3 benchmarks/render_throughput.py --out "$OUT/render.json" 2>&1 | tail -20 | tee "$OUT/render.log" ;;
     train) timeout 400 python3 benchmarks/train_throughput.py --out "$OUT/train.json" 2>&1 | grep -v -i warp | tail -20 | tee "$OUT/train.log" ;;
     attention) i=0  # train-step variants at the paper's sizes, one run: XLA's attention against cuDNN's, remat or not
