@@ -110,10 +110,10 @@ def pointwise_group_norm(pc: Conv, pn: Norm, x: jax.Array, groups: int, eps: flo
     an image follow from the input channels' mean and covariance (C_in x C_in, cheap for
     few input channels) through the weights, and the convolution and the normalisation fold
     into one affine map an image: x - mean(x) through per-image weights and bias. Where C_in
-    is much smaller than C (the stem's 10 view channels into 64) this reads the input twice
-    and writes the output once, where the convolution then the norm write, read and reread
-    the C-channel tensor (and their backward does as much again). Statistics in float32; the
-    output in x's dtype. The same function to float rounding (tests/nets)."""
+    is much smaller than C (the stem's 10 view channels into 64) no C-channel tensor is
+    written and reread for the statistics, forward or backward: XLA counts half the bytes
+    for the stem's gradient on the CPU (benchmarks/stem_traffic.py). Statistics in float32;
+    the output in x's dtype. The same function to float rounding (tests/nets)."""
     b, h, w, ci = x.shape
     c = pc.w.shape[-1]
     x32 = x.astype(jnp.float32).reshape(b, h * w, ci)
@@ -126,7 +126,7 @@ def pointwise_group_norm(pc: Conv, pn: Norm, x: jax.Array, groups: int, eps: flo
     mg = mean_c.reshape(b, groups, c // groups)
     mu = jnp.mean(mg, axis=-1, keepdims=True)  # a group's mean, then its variance (total variance)
     var = jnp.mean(var_c.reshape(b, groups, c // groups) + jnp.square(mg - mu), axis=-1, keepdims=True)
-    inv = (jax.lax.rsqrt(var + eps) * jnp.ones_like(mg)).reshape(b, c) * pn.scale.astype(jnp.float32)  # [B, C]
+    inv = jnp.broadcast_to(jax.lax.rsqrt(var + eps), mg.shape).reshape(b, c) * pn.scale.astype(jnp.float32)  # [B, C]
     w_img = wt[None] * inv[:, None, :]  # [B, C_in, C]
     b_img = (mg - mu).reshape(b, c) * inv + pn.bias.astype(jnp.float32)  # [B, C]
     y = jnp.einsum("bpi,bic->bpc", xc.astype(x.dtype), w_img.astype(x.dtype)) + b_img[:, None].astype(x.dtype)

@@ -53,8 +53,8 @@ class NetConfig:
     # With remat on, whether the transformer blocks are recomputed too (False: only the stem
     # is; the blocks' activations are stored, and the backward runs no second forward of
     # them). At the paper's sizes in bf16 the backward's residuals are 0.07 GB a sample with
-    # both recomputed, 0.56 with the stem alone, 0.80 with neither (the vjp's residuals at
-    # batch 2 on the CPU).
+    # both recomputed, 0.56 with the stem alone, 0.68 with neither (both stages' vjp
+    # residuals at batch 2 on the CPU, with the folded stem).
     remat_blocks: bool = True
     # Blocks as one lax.scan over layers (True) or a Python loop (see layers.blocks).
     scan_blocks: bool = True
