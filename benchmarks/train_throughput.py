@@ -105,7 +105,7 @@ def hlo_op_names(hlo_text: str) -> dict[str, str]:
     """Instruction name, spelt as XLA names its kernels ('.' and '-' as '_') -> the op_name
     metadata (JAX's scopes) of that instruction in a compiled module's text."""
     out = {}
-    for m in re.finditer(r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?op_name="([^"]*)"', hlo_text, re.M):
+    for m in re.finditer(r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?op_name="([^"]*)"', hlo_text, re.MULTILINE):
         out[re.sub(r"[.\-]", "_", m.group(1))] = m.group(2)
     return out
 

@@ -218,7 +218,7 @@ def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, re
     if scan:
         return jax.lax.scan(body, x, p)[0]
     for i in range(jax.tree.leaves(p)[0].shape[0]):
-        x = body(x, jax.tree.map(lambda a: a[i], p))[0]
+        x = body(x, jax.tree.map(lambda a, i=i: a[i], p))[0]
     return x
 
 

@@ -155,8 +155,8 @@ def test_remat_and_unrolled_blocks_change_memory_not_gradients():
     params = policy.init_policy(KEY, cfg)
     views, proprio, tok, mask = _inputs()
     lang = policy.encode(params, tok, mask, cfg)
-    variants = {"none": dict(remat=False), "all": dict(remat=True), "stem": dict(remat=True, remat_blocks=False),
-                "all_loop": dict(remat=True, scan_blocks=False)}
+    variants = {"none": {"remat": False}, "all": {"remat": True}, "stem": {"remat": True, "remat_blocks": False},
+                "all_loop": {"remat": True, "scan_blocks": False}}
 
     def loss(p, name):
         return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, dataclasses.replace(cfg, **variants[name])).heatmap ** 2)
