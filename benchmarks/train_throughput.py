@@ -101,12 +101,17 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
 SCOPES = ("prepare", "optimizer", "text", "heads", "patchify", "within_view", "joint", "upsample")
 
 
+def kernel_spelling(instruction: str) -> str:
+    """An HLO instruction's name as XLA names its kernel ('.' and '-' as '_')."""
+    return re.sub(r"[.\-]", "_", instruction)
+
+
 def hlo_op_names(hlo_text: str) -> dict[str, str]:
-    """Instruction name, spelt as XLA names its kernels ('.' and '-' as '_') -> the op_name
-    metadata (JAX's scopes) of that instruction in a compiled module's text."""
+    """Instruction name, in `kernel_spelling` -> the op_name metadata (JAX's scopes) of that
+    instruction in a compiled module's text."""
     out = {}
     for m in re.finditer(r'^\s*(?:ROOT )?%?([\w.\-]+) = [^\n]*?op_name="([^"]*)"', hlo_text, re.MULTILINE):
-        out[re.sub(r"[.\-]", "_", m.group(1))] = m.group(2)
+        out[kernel_spelling(m.group(1))] = m.group(2)
     return out
 
 
@@ -153,7 +158,7 @@ def kernel_table(trace_dir: Path, hlo_text: str = "", top: int = 60) -> dict:
             args = e.get("args", {})
             args_seen.update(args)
             hlo = str(args.get("hlo_op", "")) or e["name"]
-            row = total.setdefault(e["name"], [0.0, 0, ops.get(re.sub(r"[.\-]", "_", hlo), "")])
+            row = total.setdefault(e["name"], [0.0, 0, ops.get(kernel_spelling(hlo), "")])
             row[0] += float(e.get("dur", 0.0))
             row[1] += 1
     if not total:  # an unfamiliar trace layout: say which threads it has
@@ -165,7 +170,8 @@ def kernel_table(trace_dir: Path, hlo_text: str = "", top: int = 60) -> dict:
         where, pas = op_scope(op) if op else ("(unmapped)", "")
         kind = kernel_kind(k)
         by_kind[kind] = by_kind.get(kind, 0.0) + us
-        by_where[f"{where} {pas}".strip()] = by_where.get(f"{where} {pas}".strip(), 0.0) + us
+        place = f"{where} {pas}".strip()
+        by_where[place] = by_where.get(place, 0.0) + us
         rows.append({"kernel": k[:120], "us": round(us, 1), "calls": calls, "kind": kind, "where": where,
                      "pass": pas, "op": op[-160:]})
     srt = lambda d: {k: round(v, 1) for k, v in sorted(d.items(), key=lambda kv: -kv[1])}  # noqa: E731

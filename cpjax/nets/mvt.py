@@ -151,8 +151,9 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         pr = layers.linear(p.proprio, proprio[:, :3].astype(dt)) + p.step_embed[k]  # [B, C]
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
+    remat_blocks = cfg.remat and cfg.remat_blocks
     with jax.named_scope("within_view"):
-        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=cfg.remat and cfg.remat_blocks,
+        x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=remat_blocks,
                           impl=cfg.attention, scan=cfg.scan_blocks).reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
         # Views first, then language: the language padding is then a suffix of the sequence,
@@ -161,8 +162,8 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         n_view = v * g * g
         xl = jnp.concatenate([x, layers.linear(p.lang, lang.astype(dt))], axis=1)  # [B, V*N + L, D]
         kv_len = n_view + jnp.sum(lang_mask, axis=-1, dtype=jnp.int32)
-        x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=cfg.remat and cfg.remat_blocks, kv_len=kv_len,
-                          impl=cfg.attention, scan=cfg.scan_blocks)[:, :n_view]
+        x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=remat_blocks, kv_len=kv_len, impl=cfg.attention,
+                          scan=cfg.scan_blocks)[:, :n_view]
         x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
     with jax.named_scope("upsample"):
         low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]
