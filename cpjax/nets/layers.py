@@ -179,8 +179,13 @@ def attention(p: Attention, x: jax.Array, heads: int, mask: jax.Array | None = N
     the end; both implementations). impl: "xla", "cudnn" or "auto" (see `attention_impl`).
     """
     b, t, _ = x.shape
-    qkv = linear(p.qkv, x).reshape(b, t, 3, heads, -1)  # [B, T, 3, N, H]
-    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    # q, k and v are three matmuls over thirds of the [D, 3 N H] weight, for the reason
+    # `mlp`'s W1 is two: slicing one [B, T, 3, N, H] product makes its backward pad each
+    # cotangent back to the full width (three [B, T, 3, N, H] buffers a layer) before the
+    # input gradient's matmul, where three matmuls add their input gradients.
+    nh = p.out.w.shape[0]
+    q, k, v = (linear(Linear(p.qkv.w[:, i * nh:(i + 1) * nh], p.qkv.b[i * nh:(i + 1) * nh]), x).reshape(b, t, heads, -1)
+               for i in range(3))
     impl = attention_impl(impl, x.dtype, q.shape[-1])
     if mask is not None and impl == "cudnn":
         raise ValueError("cuDNN attention takes padding as kv_len (a prefix of valid keys), not a mask")

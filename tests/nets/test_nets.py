@@ -186,6 +186,24 @@ def test_geglu_is_the_split_matmul_and_its_backward_concatenates_nothing():
     assert not [ln for ln in hlo.splitlines() if "concatenate(" in ln and "[4,8,64]" in ln], hlo
 
 
+def test_attention_qkv_is_the_split_projection_and_its_backward_pads_no_activation():
+    # Three matmuls on thirds of the qkv weight are the one [B, T, 3, N, H] projection sliced,
+    # and the input gradient's backward pads no activation-sized cotangent back to 3 N H (the
+    # sliced form pads each of dq, dk and dv to [B, T, 3, N, H]); only the weight's and bias's
+    # gradients are padded, which are parameter-sized.
+    b, t, d, n, h = 2, 6, 16, 2, 8
+    p = layers.init_attention(KEY, d, n, h)
+    x = jax.random.normal(jax.random.PRNGKey(1), (b, t, d))
+    qkv = layers.linear(p.qkv, x).reshape(b, t, 3, n, h)
+    y = jax.nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
+    np.testing.assert_allclose(layers.attention(p, x, n), layers.linear(p.out, y.reshape(b, t, -1)),
+                               rtol=1e-5, atol=1e-6)
+    grad = jax.jit(jax.grad(lambda p, x: jnp.sum(layers.attention(p, x, n) ** 2), argnums=(0, 1)))
+    hlo = grad.lower(p, x).compile().as_text()
+    pads = [ln for ln in hlo.splitlines() if " pad(" in ln]
+    assert pads and not [ln for ln in pads if f"[{b},{t}," in ln], pads
+
+
 def test_rotation_heads_are_autoregressive():
     # y's logits depend on x's bin, z's on x's and y's: teacher forcing with other bins
     # changes y and z but never x.
