@@ -175,6 +175,9 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
         raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
     if cfg.net.width % cfg.net.heads:
         raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
+    for name, allowed in (("attention", ("auto", "xla", "cudnn")), ("remat_policy", ("nothing", "dots"))):
+        if getattr(cfg.net, name) not in allowed:
+            raise ConfigError(f"malformed value for 'net.{name}': {getattr(cfg.net, name)!r} (one of {', '.join(allowed)})")
     if cfg.train.warmup > cfg.train.steps:
         raise ConfigError(f"malformed value for 'train.warmup': {cfg.train.warmup} exceeds train.steps={cfg.train.steps}")
     sim = cfg.sim

@@ -205,11 +205,20 @@ def init_blocks(key: jax.Array, n: int, d: int, heads: int, head_dim: int, mlp_r
     return jax.vmap(one)(jax.random.split(key, n))
 
 
+# What a recomputed block keeps (jax.checkpoint's policy): "nothing" but its input, or also
+# the outputs of its matmuls without batch dimensions (q, k, v, the attention's output
+# projection and the MLP's three), so the backward recomputes only norms, activations and
+# attention.
+REMAT_POLICIES = {"nothing": None, "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}
+
+
 def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, remat: bool = False,
-           kv_len: jax.Array | None = None, impl: str = "xla", scan: bool = True) -> jax.Array:
+           kv_len: jax.Array | None = None, impl: str = "xla", scan: bool = True,
+           remat_policy: str = "nothing") -> jax.Array:
     """Apply stacked blocks in sequence, [B, T, D] -> [B, T, D]. mask, kv_len, impl: as
     `attention`'s. remat: recompute each block's activations in the backward pass (only the
-    block inputs are stored). scan: one `lax.scan` over the layer axis (compile time flat in
+    block inputs are stored; remat_policy "dots" also stores the matmuls' outputs, see
+    `REMAT_POLICIES`). scan: one `lax.scan` over the layer axis (compile time flat in
     depth); False unrolls it into a Python loop over the layers, the same function, whose
     stored activations (without remat) are buffers of their own rather than slices of
     scan's stacked outputs."""
@@ -219,7 +228,9 @@ def blocks(p: Block, x: jax.Array, heads: int, mask: jax.Array | None = None, re
         x = x + mlp(bp.mlp, layer_norm(bp.norm2, x))
         return x, None
 
-    body = jax.checkpoint(body) if remat else body
+    if remat_policy not in REMAT_POLICIES:
+        raise ValueError(f"remat_policy must be one of {', '.join(REMAT_POLICIES)}, got {remat_policy!r}")
+    body = jax.checkpoint(body, policy=REMAT_POLICIES[remat_policy]) if remat else body
     if scan:
         return jax.lax.scan(body, x, p)[0]
     for i in range(jax.tree.leaves(p)[0].shape[0]):

@@ -47,15 +47,19 @@ class NetConfig:
     zoom: float = 4.0  # stage 2 renders the cloud scaled by this about stage 1's point
     bf16: bool = False  # compute in bfloat16 (parameters and optimizer state stay float32)
     # Recompute the full-resolution stem and each transformer block in the backward pass
-    # instead of storing their activations: at the paper's sizes the stored activations are
-    # about 2 GB a sample without it (XLA's count on the CPU, batch 4) and 0.7 with blocks alone.
+    # instead of storing their activations. At the paper's sizes in bf16 the backward's
+    # residuals (both stages, the text encoder and the heads: `jax.vjp`'s residuals at
+    # batch 2 and 4 on the CPU, the folded stem) are 0.05 GB a sample with everything
+    # recomputed, 0.21 with remat_policy "dots", 1.04 with the stem alone (remat_blocks
+    # False), 1.27 with nothing, on top of 0.16 GB of bf16 parameter copies.
     remat: bool = True
     # With remat on, whether the transformer blocks are recomputed too (False: only the stem
-    # is; the blocks' activations are stored, and the backward runs no second forward of
-    # them). At the paper's sizes in bf16 the backward's residuals are 0.07 GB a sample with
-    # both recomputed, 0.56 with the stem alone, 0.68 with neither (both stages' vjp
-    # residuals at batch 2 on the CPU, with the folded stem).
+    # is; the blocks' activations are stored, and the backward runs no second forward of them).
     remat_blocks: bool = True
+    # What a recomputed block keeps from its forward pass: "nothing" (only its input) or
+    # "dots" (also its matmuls' outputs: the backward then recomputes norms, activations and
+    # attention, not the projections; `layers.REMAT_POLICIES`).
+    remat_policy: str = "nothing"
     # Blocks as one lax.scan over layers (True) or a Python loop (see layers.blocks).
     scan_blocks: bool = True
     # Attention: "auto" (cuDNN's fused attention on a GPU in bf16, else XLA's), "xla", "cudnn".
@@ -154,7 +158,7 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
     remat_blocks = cfg.remat and cfg.remat_blocks
     with jax.named_scope("within_view"):
         x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=remat_blocks,
-                          impl=cfg.attention, scan=cfg.scan_blocks).reshape(b, v * g * g, -1)
+                          impl=cfg.attention, scan=cfg.scan_blocks, remat_policy=cfg.remat_policy).reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
         # Views first, then language: the language padding is then a suffix of the sequence,
         # which both attention implementations take as a key length (attention has no
@@ -163,7 +167,7 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         xl = jnp.concatenate([x, layers.linear(p.lang, lang.astype(dt))], axis=1)  # [B, V*N + L, D]
         kv_len = n_view + jnp.sum(lang_mask, axis=-1, dtype=jnp.int32)
         x = layers.blocks(p.joint_blocks, xl, cfg.heads, remat=remat_blocks, kv_len=kv_len, impl=cfg.attention,
-                          scan=cfg.scan_blocks)[:, :n_view]
+                          scan=cfg.scan_blocks, remat_policy=cfg.remat_policy)[:, :n_view]
         x = layers.layer_norm(p.out_norm, x).reshape(b * v, g, g, -1)  # [B*V, g, g, D]
     with jax.named_scope("upsample"):
         low = layers.conv(p.heat2, jax.nn.gelu(layers.conv(p.heat1, x)))  # [B*V, g, g, 1]

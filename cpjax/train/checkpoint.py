@@ -20,8 +20,8 @@ import numpy as np
 from cpjax.nets import text
 
 SCHEMA = 1
-# Fields that may differ between a checkpoint and the run that resumes it (net.remat and
-# net.remat_blocks change only what the backward pass stores, net.attention and
+# Fields that may differ between a checkpoint and the run that resumes it (net.remat,
+# net.remat_blocks and net.remat_policy change only what the backward pass stores, net.attention and
 # net.scan_blocks only how the same function is computed; none the parameters).
 RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat", "net.attention", "net.scan_blocks")
 

@@ -148,15 +148,16 @@ def test_pointwise_group_norm_is_the_conv_then_the_norm():
 
 
 def test_remat_and_unrolled_blocks_change_memory_not_gradients():
-    # Recomputing the stem and the blocks in the backward pass, the stem alone, or running the
-    # blocks as a Python loop instead of a scan is the same function: the same gradients to
+    # Recomputing the stem and the blocks in the backward pass, the stem alone, the blocks
+    # but their matmuls, or running the blocks as a Python loop instead of a scan is the same
+    # function: the same gradients to
     # float rounding, while XLA stores fewer activations the more is recomputed.
     cfg = dataclasses.replace(CFG, depth_view=2, depth_joint=2)
     params = policy.init_policy(KEY, cfg)
     views, proprio, tok, mask = _inputs()
     lang = policy.encode(params, tok, mask, cfg)
     variants = {"none": {"remat": False}, "all": {"remat": True}, "stem": {"remat": True, "remat_blocks": False},
-                "all_loop": {"remat": True, "scan_blocks": False}}
+                "all_loop": {"remat": True, "scan_blocks": False}, "dots": {"remat": True, "remat_policy": "dots"}}
 
     def loss(p, name):
         return jnp.sum(mvt.mvt(p, views, proprio, lang, mask, dataclasses.replace(cfg, **variants[name])).heatmap ** 2)
@@ -171,6 +172,11 @@ def test_remat_and_unrolled_blocks_change_memory_not_gradients():
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * np.abs(a).max(), err_msg=r)
     assert saved["all"] < 0.5 * saved["none"] and saved["all"] < saved["stem"] < saved["none"], saved
     assert saved["all_loop"] == saved["all"], saved
+    # Keeping the blocks' matmul outputs stores more than recomputing them, less than
+    # recomputing only the stem (which stores every activation of the blocks).
+    assert saved["all"] < saved["dots"] < saved["stem"], saved
+    with pytest.raises(ValueError, match="remat_policy"):
+        mvt.mvt(params.stage1, views, proprio, lang, mask, dataclasses.replace(cfg, remat=True, remat_policy="most"))
 
 
 def test_geglu_is_the_split_matmul_and_its_backward_concatenates_nothing():

@@ -77,6 +77,7 @@ def test_evaluate_cli_reads_the_checkpoint(run, capsys):
     (["--set", "train.tasks=open_sesame"], "unknown task 'open_sesame'"),
     (["--set", "variant=B"], "unknown variant 'B'"),
     (["--set", "net.image_size=50"], "not a multiple of net.patch"),
+    (["--set", "net.remat_policy=most"], "malformed value for 'net.remat_policy'"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
     rc = main(argv + ["--out", str(tmp_path / "r"), "--data", str(tmp_path / "d")])
