@@ -1,4 +1,5 @@
-"""Compiling several independent programs at once."""
+"""Compiling several independent programs at once, and holding no more of them than the
+backend can keep."""
 
 from __future__ import annotations
 
@@ -31,3 +32,35 @@ def compile_missing(cache: dict, lowerers: Mapping[Hashable, Callable[[], object
     """
     todo = {k: lower for k, lower in lowerers.items() if k not in cache}
     cache.update(zip(todo, compile_all([lower() for lower in todo.values()])))
+
+
+# XLA's CPU backend loads every kernel of a compiled program into memory mappings of its own
+# (code, read-only data, data): an MJX task's evaluation program holds about 4,900 (cpu_tiny,
+# counted in /proc/self/maps), and Linux stops a process at vm.max_map_count mappings (65,530
+# by default; XLA then aborts with "LLVM ERROR: Unable to allocate section memory"), which 18
+# tasks' programs exceed. So on the CPU at most this many per-task programs are held at once;
+# a GPU's programs hold no such mappings, and all of them compile side by side.
+CPU_LIVE_PROGRAMS = 6
+
+
+def live_programs(n: int) -> int:
+    """How many of n per-task programs to compile and hold at once on this backend."""
+    import jax
+
+    return max(1, min(n, CPU_LIVE_PROGRAMS)) if jax.default_backend() == "cpu" else max(1, n)
+
+
+def groups(items: Sequence, size: int) -> list:
+    """items in consecutive groups of at most size."""
+    return [items[i:i + size] for i in range(0, len(items), size)]
+
+
+def release(cache: dict, keys) -> None:
+    """Drop these programs from `cache` and every JAX in-memory cache of compiled programs,
+    which gives their memory and mappings back (a later use compiles them again, from the
+    persistent cache where it is on)."""
+    import jax
+
+    for k in keys:
+        cache.pop(k, None)
+    jax.clear_caches()

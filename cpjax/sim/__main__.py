@@ -126,21 +126,26 @@ def cmd_generate(args) -> int:
     except dataset.DatasetError as e:
         raise BadInput(str(e)) from None
     with writer:
-        fns = generate.demo_programs(tasks, cfg.sim, args.episodes)  # all tasks compile side by side
-        t_compiled = time.time()
-        for ti, (task, fn) in enumerate(zip(tasks, fns)):
-            ok, t_task = 0, time.time()
-            for shard in generate.demo_shards(task, cfg.sim, args.episodes, seed=args.seed + 1000 * ti, fn=fn):
-                writer.add_shard(task.name, shard)
-                ok += int(shard["success"].sum())
-                bar.update(len(shard["success"]), task.name)
-            dt_task = time.time() - t_task
-            report[task.name] = {"episodes": args.episodes, "expert_success": ok / args.episodes,
-                                 "seconds": round(dt_task, 2)}
-            sys.stderr.write(f"{task.name}: expert {ok}/{args.episodes} in {dt_task:.1f}s\n")
+        # The tasks' programs compile side by side (on the CPU a group at a time, see
+        # generate.demo_program_groups); compile_seconds sums the waits for them.
+        ti, compile_s, t_wait = 0, 0.0, time.time()
+        for group in generate.demo_program_groups(tasks, cfg.sim, args.episodes):
+            compile_s += time.time() - t_wait
+            for task, fn in group:
+                ok, t_task = 0, time.time()
+                for shard in generate.demo_shards(task, cfg.sim, args.episodes, seed=args.seed + 1000 * ti, fn=fn):
+                    writer.add_shard(task.name, shard)
+                    ok += int(shard["success"].sum())
+                    bar.update(len(shard["success"]), task.name)
+                dt_task = time.time() - t_task
+                report[task.name] = {"episodes": args.episodes, "expert_success": ok / args.episodes,
+                                     "seconds": round(dt_task, 2)}
+                sys.stderr.write(f"{task.name}: expert {ok}/{args.episodes} in {dt_task:.1f}s\n")
+                ti += 1
+            t_wait = time.time()
     dt = time.time() - t0
     print(json.dumps({"out": str(out), "tasks": report, "episodes": total, "seconds": round(dt, 2),
-                      "compile_seconds": round(t_compiled - t0, 2),
+                      "compile_seconds": round(compile_s, 2),
                       "demos_per_second": round(total / dt, 3), "device": jax.devices()[0].device_kind}))
     return 0
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax._compile import compile_missing
+from cpjax._compile import compile_missing, groups, live_programs, release
 from cpjax.sim import rollout
 from cpjax.sim.tasks.base import Task
 
@@ -75,6 +75,20 @@ def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
 
     compile_missing(_PROGRAMS, {(t.name, sim, b): functools.partial(lower, t) for t in tasks})
     return [_PROGRAMS[(t.name, sim, b)] for t in tasks]
+
+
+def demo_program_groups(tasks: Sequence[Task], sim, episodes: int) -> Iterator[list]:
+    """`demo_programs` a group of tasks at a time, as [(task, program), ...] lists: every task
+    at once, except on the CPU, where at most `_compile.live_programs` tasks' programs are held
+    (their memory mappings are limited); there, with several groups, each group's programs are
+    released before the next group compiles."""
+    tasks = list(tasks)
+    size = live_programs(len(tasks))
+    b = batch_size(sim, episodes)
+    for group in groups(tasks, size):
+        yield list(zip(group, demo_programs(group, sim, episodes)))
+        if size < len(tasks):
+            release(_PROGRAMS, [(t.name, sim, b) for t in group])
 
 
 def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:

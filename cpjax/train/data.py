@@ -87,8 +87,9 @@ def ensure_demos(root: str | os.PathLike, tasks: tuple[str, ...], episodes: int,
     meta = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)}
     with dataset.DatasetWriter(path, meta=json.loads(json.dumps(meta, default=str))) as w:
         objs = [get_task(name) for name in tasks]
-        fns = generate.demo_programs(objs, sim, episodes)  # all tasks compile side by side
-        for i, (task, fn) in enumerate(zip(objs, fns)):
+        # The tasks' programs compile side by side (on the CPU a group at a time).
+        pairs = (pair for group in generate.demo_program_groups(objs, sim, episodes) for pair in group)
+        for i, (task, fn) in enumerate(pairs):
             for shard in generate.demo_shards(task, sim, episodes, seed=seed + 1000 * i, fn=fn):
                 w.add_shard(task.name, shard)
                 if progress is not None:

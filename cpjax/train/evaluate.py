@@ -22,7 +22,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from cpjax._compile import compile_missing
+from cpjax._compile import compile_missing, groups, live_programs, release
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
@@ -111,6 +111,33 @@ def _signature(args) -> tuple:
     return tuple((x.shape, str(x.dtype), x.sharding) for x in jax.tree.leaves(args))
 
 
+def _run_sweep(fn, args, variations, episodes: int, seeds: int, video: int):
+    """One task's compiled sweep run and summarised: (its results entry, the first `video`
+    episodes' frames or None). Episodes past episodes x seeds are the mesh's padding."""
+    e = episodes * seeds
+    t0 = time.time()
+    out = fn(*args)
+    out = jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), out)
+    dt = time.time() - t0
+    out = EvalOut(out.success[:e], out.steps[:e], out.failed[:e], None if out.frames is None else out.frames[:, :e])
+    succ = np.asarray(out.success).reshape(seeds, episodes)
+    per_seed = succ.mean(axis=1)
+    var = np.asarray(variations)
+    per_var = {int(v): {"episodes": int((var == v).sum()), "success": float(succ.reshape(-1)[var == v].mean())}
+               for v in np.unique(var)}
+    result = {
+        "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
+        "per_seed": [float(x) for x in per_seed], "episodes": episodes, "seeds": seeds,
+        "mean_steps": float(np.mean(out.steps)), "failed_actions": int(np.sum(out.failed)),
+        "per_variation": per_var, "seconds": round(dt, 2),
+    }
+    frames = None
+    if video > 0:
+        f = np.asarray(out.frames)  # [T + 1, E, H, W, 3]
+        frames = [f[: out.steps[j] + 1, j] for j in range(min(video, f.shape[1]))]
+    return result, frames
+
+
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
              full_length: bool = False, mesh=None):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
@@ -140,32 +167,20 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
         inputs.append((key, args, variations))
         lowerers[key] = functools.partial(key[0].lower, *args)
-    compile_missing(_PROGRAMS, lowerers)  # every task's sweep compiles side by side, once a process
-    for name, (key, args, variations) in zip(tasks, inputs):
-        fn = _PROGRAMS[key]
-        t0 = time.time()
-        out = fn(*args)
-        out = jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), out)
-        dt = time.time() - t0
-        out = EvalOut(out.success[:e], out.steps[:e], out.failed[:e],
-                      None if out.frames is None else out.frames[:, :e])
-        succ = np.asarray(out.success).reshape(seeds, episodes)
-        per_seed = succ.mean(axis=1)
-        var = np.asarray(variations)
-        per_var = {int(v): {"episodes": int((var == v).sum()), "success": float(succ.reshape(-1)[var == v].mean())}
-                   for v in np.unique(var)}
-        results[name] = {
-            "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
-            "per_seed": [float(x) for x in per_seed], "episodes": episodes, "seeds": seeds,
-            "mean_steps": float(np.mean(out.steps)), "failed_actions": int(np.sum(out.failed)),
-            "per_variation": per_var, "seconds": round(dt, 2),
-        }
-        if video > 0:
-            f = np.asarray(out.frames)  # [T + 1, E, H, W, 3]
-            steps = np.asarray(out.steps)
-            videos[name] = [f[: steps[j] + 1, j] for j in range(min(video, f.shape[1]))]
-        if progress is not None:
-            progress(name, dt)
+    # Every task's sweep compiles side by side, once a process; on the CPU at most
+    # `_compile.live_programs` tasks' programs are held at once (their memory mappings are
+    # limited), so there several groups compile one after the other, each released after its run.
+    size = live_programs(len(tasks))
+    for group in groups(list(zip(tasks, inputs)), size):
+        compile_missing(_PROGRAMS, {key: lowerers[key] for _, (key, _, _) in group})
+        for name, (key, args, variations) in group:
+            results[name], frames = _run_sweep(_PROGRAMS[key], args, variations, episodes, seeds, video)
+            if video > 0:
+                videos[name] = frames
+            if progress is not None:
+                progress(name, results[name]["seconds"])
+        if size < len(tasks):
+            release(_PROGRAMS, [key for _, (key, _, _) in group])
     return results, videos
 
 
