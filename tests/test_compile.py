@@ -40,8 +40,11 @@ def test_demo_programs_come_a_group_at_a_time_on_the_cpu(monkeypatch):
     assert jax.default_backend() == "cpu"
     log = []
     monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 2)
-    monkeypatch.setattr(generate, "demo_programs", lambda group, sim, ep: log.append(("compile", [t.name for t in group]))
-                        or [f"fn_{t.name}" for t in group])
+    def demo_programs(group, sim, episodes):
+        log.append(("compile", [t.name for t in group]))
+        return [f"fn_{t.name}" for t in group]
+
+    monkeypatch.setattr(generate, "demo_programs", demo_programs)
     monkeypatch.setattr(generate, "release", lambda cache, keys: log.append(("release", [k[0] for k in keys])))
     tasks = [SimpleNamespace(name=f"t{i}") for i in range(5)]
     sim = SimpleNamespace(batch=4)

@@ -158,7 +158,8 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
     remat_blocks = cfg.remat and cfg.remat_blocks
     with jax.named_scope("within_view"):
         x = layers.blocks(p.view_blocks, x.reshape(b * v, g * g, -1), cfg.heads, remat=remat_blocks,
-                          impl=cfg.attention, scan=cfg.scan_blocks, remat_policy=cfg.remat_policy).reshape(b, v * g * g, -1)
+                          impl=cfg.attention, scan=cfg.scan_blocks, remat_policy=cfg.remat_policy)
+        x = x.reshape(b, v * g * g, -1)
     with jax.named_scope("joint"):
         # Views first, then language: the language padding is then a suffix of the sequence,
         # which both attention implementations take as a key length (attention has no
