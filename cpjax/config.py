@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from cpjax.nets import layers
 from cpjax.nets.mvt import NetConfig
 from cpjax.sim.control import ControlConfig
 from cpjax.sim.scene import SceneConfig
@@ -175,7 +176,7 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
         raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
     if cfg.net.width % cfg.net.heads:
         raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
-    for name, allowed in (("attention", ("auto", "xla", "cudnn")), ("remat_policy", ("nothing", "dots"))):
+    for name, allowed in (("attention", layers.ATTENTION_IMPLS), ("remat_policy", tuple(layers.REMAT_POLICIES))):
         if getattr(cfg.net, name) not in allowed:
             raise ConfigError(f"malformed value for 'net.{name}': {getattr(cfg.net, name)!r} (one of {', '.join(allowed)})")
     if cfg.train.warmup > cfg.train.steps:

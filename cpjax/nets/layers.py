@@ -157,12 +157,15 @@ def init_attention(key: jax.Array, d: int, heads: int, head_dim: int) -> Attenti
     return Attention(init_linear(k1, d, 3 * heads * head_dim), init_linear(k2, heads * head_dim, d))
 
 
+ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+
+
 def attention_impl(choice: str, dtype, head_dim: int) -> str:
     """The `jax.nn.dot_product_attention` implementation for `choice` ("xla", "cudnn" or
     "auto"): "auto" takes cuDNN's fused (flash) attention where it applies, on a GPU in
     bf16 or fp16 with a head size a multiple of 8 up to 128, and XLA's otherwise (the CPU,
     float32). XLA's materialises every [T, T] score matrix in float32 in device memory."""
-    if choice not in ("auto", "xla", "cudnn"):
+    if choice not in ATTENTION_IMPLS:
         raise ValueError(f"attention implementation must be auto, xla or cudnn, got {choice!r}")
     if choice != "auto":
         return choice
