@@ -12,8 +12,9 @@ run is timed on its own. Without --ckpt the policy is untrained (its first keypo
 would end every episode at once), so the sweep runs with `full_length`: all eval.max_steps
 keyframe steps are simulated for every episode, the worst case a trained policy's sweep can
 take. With --ckpt episodes end as in a real evaluation. Reports episodes/s a task and overall,
-mean keyframe steps, and the projected time of RLBench's 1,350-episode protocol (18 tasks x 25
-episodes x 3 seeds) at the measured rate. Impure; writes JSON.
+mean keyframe steps (until an episode ended, and simulated), and the projected time of
+RLBench's 1,350-episode protocol (18 tasks x 25 episodes x 3 seeds) at the measured rate.
+Impure; writes JSON.
 """
 
 from __future__ import annotations
@@ -70,7 +71,11 @@ def main(argv=None):
     total_n = n * len(tasks)
     for name in tasks:
         dt = r[name]["seconds"]
-        res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "mean_steps": r[name]["mean_steps"],
+        # mean_steps: keyframe steps an episode took until it ended; with full_length every
+        # episode is still simulated for all max_steps (simulated_steps), which is what is timed.
+        steps = r[name]["mean_steps"]
+        res["tasks"][name] = {"seconds": dt, "episodes_per_second": n / dt, "mean_steps": steps,
+                              "simulated_steps": cfg.eval.max_steps if full else steps,
                               "success": r[name]["success_mean"]}
         print(json.dumps({name: res["tasks"][name]}), flush=True)
     res["compile_s"] = wall - total_s

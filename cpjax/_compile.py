@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import os
-from typing import Callable, Hashable, Mapping, Sequence
+from typing import Callable, Hashable, Iterator, Mapping, Sequence
 
 
 def compile_all(lowered: Sequence, workers: int | None = None) -> list:
@@ -64,3 +64,20 @@ def release(cache: dict, keys) -> None:
     for k in keys:
         cache.pop(k, None)
     jax.clear_caches()
+
+
+def program_groups(cache: dict, lowerers: Mapping[Hashable, Callable[[], object]]) -> Iterator[dict]:
+    """Compile the programs of `lowerers` (key -> a function returning the lowered program, in
+    run order) a group of `live_programs` at a time, yielding each group as {key: compiled}.
+
+    With one group (any accelerator, or few programs) they stay in `cache` for the rest of the
+    process. With several, each group is released once the caller is done with it (the code
+    after its `yield`), before the next group compiles.
+    """
+    keys = list(lowerers)
+    size = live_programs(len(keys))
+    for group in groups(keys, size):
+        compile_missing(cache, {k: lowerers[k] for k in group})
+        yield {k: cache[k] for k in group}
+        if size < len(keys):
+            release(cache, group)

@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+from collections import namedtuple
 from types import SimpleNamespace
 
 import jax
@@ -34,28 +35,50 @@ def test_release_gives_the_programs_memory_mappings_back():
     assert left == 0 and after < held, out.stdout
 
 
-def test_demo_programs_come_a_group_at_a_time_on_the_cpu(monkeypatch):
-    # Five tasks with room for two programs: groups of 2, 2 and 1, each group's programs
-    # released once its tasks are done and before the next group compiles.
-    assert jax.default_backend() == "cpu"
-    log = []
-    monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 2)
-    def demo_programs(group, sim, episodes):
-        log.append(("compile", [t.name for t in group]))
-        return [f"fn_{t.name}" for t in group]
+class _Lowered:
+    """A stand-in for a lowered program: compiling it logs its name."""
 
-    monkeypatch.setattr(generate, "demo_programs", demo_programs)
-    monkeypatch.setattr(generate, "release", lambda cache, keys: log.append(("release", [k[0] for k in keys])))
-    tasks = [SimpleNamespace(name=f"t{i}") for i in range(5)]
-    sim = SimpleNamespace(batch=4)
-    for group in generate.demo_program_groups(tasks, sim, 8):
-        log.append(("run", [fn for _, fn in group]))
-    assert log == [("compile", ["t0", "t1"]), ("run", ["fn_t0", "fn_t1"]), ("release", ["t0", "t1"]),
-                   ("compile", ["t2", "t3"]), ("run", ["fn_t2", "fn_t3"]), ("release", ["t2", "t3"]),
-                   ("compile", ["t4"]), ("run", ["fn_t4"]), ("release", ["t4"])]
-    # Room for all of them: one group, nothing released (a second run reuses the programs).
+    def __init__(self, name, log):
+        self.name, self.log = name, log
+
+    def compile(self):
+        self.log.append(("compile", self.name))
+        return f"fn_{self.name}"
+
+
+def test_programs_come_a_group_at_a_time_on_the_cpu(monkeypatch):
+    # Five programs with room for two: groups of 2, 2 and 1, each released once the caller is
+    # done with it and before the next group compiles.
+    assert jax.default_backend() == "cpu"
+    log, cache = [], {}
+    monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 2)
+    monkeypatch.setattr(_compile, "release", lambda c, keys: log.append(("release", list(keys))))
+    lowerers = {f"t{i}": (lambda i=i: _Lowered(f"t{i}", log)) for i in range(5)}
+    for progs in _compile.program_groups(cache, lowerers):
+        log.append(("run", list(progs.values())))
+    compiled = lambda *names: sorted(("compile", n) for n in names)  # noqa: E731 (compiled side by side)
+    assert sorted(log[:2]) == compiled("t0", "t1") and sorted(log[4:6]) == compiled("t2", "t3")
+    assert log[2:4] + log[6:] == [("run", ["fn_t0", "fn_t1"]), ("release", ["t0", "t1"]),
+                                  ("run", ["fn_t2", "fn_t3"]), ("release", ["t2", "t3"]),
+                                  ("compile", "t4"), ("run", ["fn_t4"]), ("release", ["t4"])]
+    # Room for all of them: one group, nothing released, so a second run compiles nothing.
     monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 6)
-    log.clear()
-    assert [len(g) for g in generate.demo_program_groups(tasks, sim, 8)] == [5]
-    assert [kind for kind, _ in log] == ["compile"]
+    cache.clear(), log.clear()
+    assert [len(g) for g in _compile.program_groups(cache, lowerers)] == [5]
+    assert [g for g in _compile.program_groups(cache, lowerers)] == [{f"t{i}": f"fn_t{i}" for i in range(5)}]
+    assert sorted(log) == compiled(*lowerers)
     assert _compile.live_programs(18) == 6 and _compile.live_programs(3) == 3
+
+
+def test_demo_program_groups_pair_each_task_with_its_program(monkeypatch):
+    # generate's groups are _compile.program_groups over its per-task lowerers.
+    monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 2)
+    monkeypatch.setattr(_compile, "release", lambda c, keys: None)
+    monkeypatch.setattr(generate, "_PROGRAMS", {})
+    log = []
+    monkeypatch.setattr(generate, "_demo_lowerers",
+                        lambda tasks, sim, b: {(t.name, sim, b): (lambda t=t: _Lowered(t.name, log)) for t in tasks})
+    tasks = [SimpleNamespace(name=f"t{i}") for i in range(3)]
+    sim = namedtuple("Sim", "batch")(4)  # hashable, as a frozen SimConfig is
+    got = [[(t.name, fn) for t, fn in g] for g in generate.demo_program_groups(tasks, sim, 8)]
+    assert got == [[("t0", "fn_t0"), ("t1", "fn_t1")], [("t2", "fn_t2")]]

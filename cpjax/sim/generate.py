@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax._compile import compile_missing, groups, live_programs, release
+from cpjax._compile import compile_missing, program_groups
 from cpjax.sim import rollout
 from cpjax.sim.tasks.base import Task
 
@@ -63,32 +63,32 @@ def batch_size(sim, episodes: int) -> int:
 _PROGRAMS: dict = {}
 
 
+def _demo_lowerers(tasks: Sequence[Task], sim, b: int) -> dict:
+    """(task name, sim config, batch) -> a function lowering the task's batched demo program."""
+    def lower(task):
+        keys, variations = episode_keys(0, task, 0, b)
+        return rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations)
+
+    return {(t.name, sim, b): functools.partial(lower, t) for t in tasks}
+
+
 def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
     """Compiled batched demo functions (keys [b, 2], variations [b]) -> Demo, one a task, for
     b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig) and kept
     for the rest of the process."""
     b = batch_size(sim, episodes)
-
-    def lower(task):
-        keys, variations = episode_keys(0, task, 0, b)
-        return rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations)
-
-    compile_missing(_PROGRAMS, {(t.name, sim, b): functools.partial(lower, t) for t in tasks})
+    compile_missing(_PROGRAMS, _demo_lowerers(tasks, sim, b))
     return [_PROGRAMS[(t.name, sim, b)] for t in tasks]
 
 
 def demo_program_groups(tasks: Sequence[Task], sim, episodes: int) -> Iterator[list]:
-    """`demo_programs` a group of tasks at a time, as [(task, program), ...] lists: every task
-    at once, except on the CPU, where at most `_compile.live_programs` tasks' programs are held
-    (their memory mappings are limited); there, with several groups, each group's programs are
-    released before the next group compiles."""
+    """`demo_programs` a group of tasks at a time (`_compile.program_groups`), as
+    [(task, program), ...] lists: every task at once, except on the CPU, where at most
+    `_compile.live_programs` tasks' programs are held (their memory mappings are limited)."""
     tasks = list(tasks)
-    size = live_programs(len(tasks))
     b = batch_size(sim, episodes)
-    for group in groups(tasks, size):
-        yield list(zip(group, demo_programs(group, sim, episodes)))
-        if size < len(tasks):
-            release(_PROGRAMS, [(t.name, sim, b) for t in group])
+    for progs in program_groups(_PROGRAMS, _demo_lowerers(tasks, sim, b)):
+        yield [(t, progs[(t.name, sim, b)]) for t in tasks if (t.name, sim, b) in progs]
 
 
 def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:

@@ -22,7 +22,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from cpjax._compile import compile_missing, groups, live_programs, release
+from cpjax._compile import program_groups
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
@@ -170,17 +170,15 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
     # Every task's sweep compiles side by side, once a process; on the CPU at most
     # `_compile.live_programs` tasks' programs are held at once (their memory mappings are
     # limited), so there several groups compile one after the other, each released after its run.
-    size = live_programs(len(tasks))
-    for group in groups(list(zip(tasks, inputs)), size):
-        compile_missing(_PROGRAMS, {key: lowerers[key] for _, (key, _, _) in group})
-        for name, (key, args, variations) in group:
-            results[name], frames = _run_sweep(_PROGRAMS[key], args, variations, episodes, seeds, video)
+    for progs in program_groups(_PROGRAMS, lowerers):
+        for name, (key, args, variations) in zip(tasks, inputs):
+            if key not in progs:
+                continue
+            results[name], frames = _run_sweep(progs[key], args, variations, episodes, seeds, video)
             if video > 0:
                 videos[name] = frames
             if progress is not None:
                 progress(name, results[name]["seconds"])
-        if size < len(tasks):
-            release(_PROGRAMS, [key for _, (key, _, _) in group])
     return results, videos
 
 
