@@ -56,14 +56,16 @@ def test_programs_come_a_group_at_a_time_on_the_cpu(monkeypatch):
     lowerers = {f"t{i}": (lambda i=i: _Lowered(f"t{i}", log)) for i in range(5)}
     for progs in _compile.program_groups(cache, lowerers):
         log.append(("run", list(progs.values())))
-    compiled = lambda *names: sorted(("compile", n) for n in names)  # noqa: E731 (compiled side by side)
+    # A group's programs compile side by side in threads, so in either order.
+    compiled = lambda *names: sorted(("compile", n) for n in names)  # noqa: E731
     assert sorted(log[:2]) == compiled("t0", "t1") and sorted(log[4:6]) == compiled("t2", "t3")
     assert log[2:4] + log[6:] == [("run", ["fn_t0", "fn_t1"]), ("release", ["t0", "t1"]),
                                   ("run", ["fn_t2", "fn_t3"]), ("release", ["t2", "t3"]),
                                   ("compile", "t4"), ("run", ["fn_t4"]), ("release", ["t4"])]
     # Room for all of them: one group, nothing released, so a second run compiles nothing.
     monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 6)
-    cache.clear(), log.clear()
+    cache.clear()
+    log.clear()
     assert [len(g) for g in _compile.program_groups(cache, lowerers)] == [5]
     assert [g for g in _compile.program_groups(cache, lowerers)] == [{f"t{i}": f"fn_t{i}" for i in range(5)}]
     assert sorted(log) == compiled(*lowerers)
@@ -75,9 +77,8 @@ def test_demo_program_groups_pair_each_task_with_its_program(monkeypatch):
     monkeypatch.setattr(_compile, "CPU_LIVE_PROGRAMS", 2)
     monkeypatch.setattr(_compile, "release", lambda c, keys: None)
     monkeypatch.setattr(generate, "_PROGRAMS", {})
-    log = []
     monkeypatch.setattr(generate, "_demo_lowerers",
-                        lambda tasks, sim, b: {(t.name, sim, b): (lambda t=t: _Lowered(t.name, log)) for t in tasks})
+                        lambda tasks, sim, b: {(t.name, sim, b): (lambda t=t: _Lowered(t.name, [])) for t in tasks})
     tasks = [SimpleNamespace(name=f"t{i}") for i in range(3)]
     sim = namedtuple("Sim", "batch")(4)  # hashable, as a frozen SimConfig is
     got = [[(t.name, fn) for t, fn in g] for g in generate.demo_program_groups(tasks, sim, 8)]
