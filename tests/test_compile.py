@@ -83,3 +83,25 @@ def test_demo_program_groups_pair_each_task_with_its_program(monkeypatch):
     sim = namedtuple("Sim", "batch")(4)  # hashable, as a frozen SimConfig is
     got = [[(t.name, fn) for t, fn in g] for g in generate.demo_program_groups(tasks, sim, 8)]
     assert got == [[("t0", "fn_t0"), ("t1", "fn_t1")], [("t2", "fn_t2")]]
+
+
+def test_evaluation_precompiled_from_shapes_is_the_program_evaluate_runs(monkeypatch):
+    # precompile lowers from the parameters' shapes while training runs; its programs serve
+    # evaluate only if their keys (jitted program, argument shapes, dtypes and shardings) are
+    # the keys evaluate builds from the trained parameters. No program is compiled here.
+    from cpjax.config import preset
+    from cpjax.nets import policy
+    from cpjax.train import evaluate
+
+    cfg = preset("cpu_tiny")
+    tasks = ("push_buttons",)
+    params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
+    shapes = jax.eval_shape(lambda k: policy.init_policy(k, cfg.net), jax.random.PRNGKey(0))
+    ahead, _ = evaluate._sweeps(shapes, cfg, tasks, 2, 1, 0, False, None)
+    real, _ = evaluate._sweeps(params, cfg, tasks, 2, 1, 0, False, None)
+    assert [k for k, _, _ in ahead] == [k for k, _, _ in real]
+    # When the programs would not all be held at once (more than six tasks on the CPU),
+    # precompile leaves them to evaluate's groups and compiles nothing.
+    monkeypatch.setattr(evaluate, "live_programs", lambda n: n - 1)
+    monkeypatch.setattr(_compile, "compile_all", lambda lowered, workers=None: 1 / 0)
+    assert evaluate.precompile(shapes, cfg, tasks, 2, 1) == 0

@@ -11,7 +11,8 @@
    metrics.jsonl and an atomic checkpoint in --out;
 3. validation (train.val_episodes > 0): the policy's keypose error at every keyframe of the
    held-out demos, validation.json and a table (cpjax.train.validate);
-4. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop;
+4. evaluation: eval.episodes x eval.seeds episodes a task with the policy in the loop (its
+   programs compile in a thread while training runs, cpjax.train.evaluate.precompile);
    results.json and results.md (a Markdown table) in --out, the table on stdout, then one
    last line of JSON with the timings and the fraction of demos whose expert succeeded.
 
@@ -166,6 +167,7 @@ def cmd_train(args) -> int:
         expert = data.demo_success(data_dir, tasks)
     except data.DataError as e:
         raise BadInput(str(e)) from None
+    ahead = None if args.no_eval else _precompile_eval(cfg, tasks, args.video)
     try:
         res = loop.train(cfg, data_dir, out, resume=args.resume)
     except (data.DataError, checkpoint.CheckpointError) as e:
@@ -182,6 +184,7 @@ def cmd_train(args) -> int:
         report["validation"] = _validate(res.state.params, cfg, data_dir, tasks, out)
     if not args.no_eval:
         t_eval = time.time()
+        report["eval_compiled_ahead"] = _joined(ahead)
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
                                    _eval_progress)
         if is_writer():
@@ -193,6 +196,42 @@ def cmd_train(args) -> int:
     if is_writer():
         print(json.dumps(report))
     return 0
+
+
+def _precompile_eval(cfg, tasks, video):
+    """The evaluation's programs compiling in a thread while training runs
+    (cpjax.train.evaluate.precompile, from the parameters' shapes): a Future of
+    (programs compiled, seconds taken)."""
+    import concurrent.futures as cf
+
+    import jax
+
+    from cpjax.nets import policy
+    from cpjax.train.evaluate import precompile
+
+    shapes = jax.eval_shape(lambda k: policy.init_policy(k, cfg.net), jax.random.PRNGKey(0))
+
+    def run():
+        t0 = time.time()
+        n = precompile(shapes, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, video)
+        return n, time.time() - t0
+
+    ex = cf.ThreadPoolExecutor(1, thread_name_prefix="precompile")
+    try:
+        return ex.submit(run)
+    finally:
+        ex.shutdown(wait=False)  # the thread ends with its work; the interpreter joins it at exit
+
+
+def _joined(ahead):
+    """Wait for `_precompile_eval`; its summary for the report. If it failed, say so in one
+    line: the evaluation then compiles its programs itself (and meets the error, if any)."""
+    try:
+        n, seconds = ahead.result()
+    except Exception as e:  # noqa: BLE001 (the evaluation compiles them again and reports)
+        sys.stderr.write(f"evaluation programs not compiled ahead ({type(e).__name__}: {e}); compiling them now\n")
+        return None
+    return {"programs": n, "seconds": round(seconds, 1)}
 
 
 def _validate(params, cfg, data_dir, tasks, out):

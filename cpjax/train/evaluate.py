@@ -22,7 +22,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
-from cpjax._compile import program_groups
+from cpjax._compile import compile_missing, live_programs, program_groups
 from cpjax.nets import policy, text
 from cpjax.sim import rollout
 from cpjax.sim.generate import episode_keys
@@ -138,23 +138,25 @@ def _run_sweep(fn, args, variations, episodes: int, seeds: int, video: int):
     return result, frames
 
 
-def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
-             full_length: bool = False, mesh=None):
-    """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
-    first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
+def _place(x, sharding):
+    """A parameter leaf on `sharding`: a host or device value as a global array, a
+    `jax.ShapeDtypeStruct` (abstract parameters, for `precompile`) as one with that sharding."""
+    if isinstance(x, jax.ShapeDtypeStruct):
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+    return global_array(local_value(x), sharding)
 
-    Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
-    batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
-    every process, see cpjax.train.distributed).
-    """
+
+def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh):
+    """Each task's sweep: [(program key, arguments, variations)] in task order, and
+    {program key: its lowerer} (the key: the jitted program and its argument signature)."""
     from cpjax.sim.tasks import get_task
 
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    params = jax.tree.map(lambda x: global_array(local_value(x), rep), params)
+    params = jax.tree.map(lambda x: _place(x, rep), params)
     e = episodes * seeds
     e_pad = -(-e // mesh.size) * mesh.size  # whole slices per device; the padding repeats episode 0
-    results, videos, inputs, lowerers = {}, {}, [], {}
+    inputs, lowerers = [], {}
     for ti, name in enumerate(tasks):
         task = get_task(name)
         world = task.world(cfg.sim.scene)
@@ -167,9 +169,44 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
         inputs.append((key, args, variations))
         lowerers[key] = functools.partial(key[0].lower, *args)
-    # Every task's sweep compiles side by side, once a process; on the CPU at most
-    # `_compile.live_programs` tasks' programs are held at once (their memory mappings are
-    # limited), so there several groups compile one after the other, each released after its run.
+    return inputs, lowerers
+
+
+def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0,
+               full_length: bool = False, mesh=None) -> int:
+    """Compile the programs of `evaluate` with the same arguments ahead of it, so that it then
+    compiles nothing: the pipeline runs this in a thread while training runs, and the tasks'
+    programs (MJX worlds with the policy in the loop, a minute or more each to compile on a GPU
+    host) compile on the host's cores while the device trains. params: the parameters or
+    their shapes (`jax.ShapeDtypeStruct` leaves, e.g. from `jax.eval_shape`).
+
+    Returns how many programs it compiled: none when they would not all be held at once
+    (`_compile.live_programs`: more than six tasks on the CPU), as `evaluate` then compiles
+    and releases them a group at a time.
+    """
+    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh)
+    if live_programs(len(lowerers)) < len(lowerers):
+        return 0
+    todo = [k for k in lowerers if k not in _PROGRAMS]
+    compile_missing(_PROGRAMS, lowerers)
+    return len(todo)
+
+
+def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
+             full_length: bool = False, mesh=None):
+    """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
+    first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
+
+    Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
+    batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
+    every process, see cpjax.train.distributed).
+    """
+    results, videos = {}, {}
+    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh)
+    # Every task's sweep compiles side by side, once a process (or ahead, in `precompile`); on
+    # the CPU at most `_compile.live_programs` tasks' programs are held at once (their memory
+    # mappings are limited), so there several groups compile one after the other, each
+    # released after its run.
     for progs in program_groups(_PROGRAMS, lowerers):
         for name, (key, args, variations) in zip(tasks, inputs):
             if key not in progs:

@@ -18,16 +18,27 @@ SMALL: list[str] = []
 def run(tmp_path_factory):
     base = tmp_path_factory.mktemp("e2e")
     import io
+    import threading
     from contextlib import redirect_stdout
 
+    from cpjax import _compile
+
+    compiles = []  # (thread name, programs) of every compile_all call
+
+    def counted(lowered, workers=None):
+        compiles.append((threading.current_thread().name, len(lowered)))
+        return real(lowered, workers)
+
+    real = _compile.compile_all
     buf = io.StringIO()
-    with redirect_stdout(buf):
+    with pytest.MonkeyPatch.context() as mp, redirect_stdout(buf):
+        mp.setattr(_compile, "compile_all", counted)
         rc = main(["--out", str(base / "run"), "--data", str(base / "demos")] + SMALL)
-    return rc, buf.getvalue(), base
+    return rc, buf.getvalue(), base, compiles
 
 
 def test_tiny_pipeline_learns_push_buttons(run):
-    rc, out, base = run
+    rc, out, base, _ = run
     assert rc == 0
     report = json.loads(out.strip().splitlines()[-1])
     # An untrained policy succeeds in none of these 10 episodes: its first keypose is
@@ -59,7 +70,7 @@ def test_tiny_pipeline_learns_push_buttons(run):
 def test_evaluate_cli_reads_the_checkpoint(run, capsys):
     # The pipeline's own sweep (10 episodes, 1 seed): the process already holds its compiled
     # program, so this costs the rollouts only.
-    _, _, base = run
+    _, _, base, _ = run
     rc = eval_main(["--ckpt", str(base / "run"), "--episodes", "10", "--seeds", "1", "--out", str(base / "ev")])
     assert rc == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 10
@@ -68,6 +79,20 @@ def test_evaluate_cli_reads_the_checkpoint(run, capsys):
     pipeline = json.loads((base / "run" / "results.json").read_text())["push_buttons"]
     again = json.loads((base / "ev" / "results.json").read_text())["push_buttons"]
     assert again["per_seed"] == pipeline["per_seed"] and again["per_variation"] == pipeline["per_variation"]
+
+
+def test_evaluation_compiles_while_training_runs(run):
+    # The evaluation's one program (push_buttons) compiled in the precompile thread, started
+    # before training; the sweep after training found it compiled and compiled nothing.
+    rc, out, _, compiles = run
+    report = json.loads(out.strip().splitlines()[-1])
+    assert rc == 0 and report["eval_compiled_ahead"]["programs"] == 1, report
+    ahead = [n for name, n in compiles if name.startswith("precompile")]
+    assert ahead == [1], compiles
+    # The main thread compiled at most the demo program (none if this worker already holds
+    # it), and the evaluation's pass, the last, found its program compiled: an empty list.
+    main_thread = [n for name, n in compiles if not name.startswith("precompile")]
+    assert main_thread[-1] == 0 and sum(main_thread) <= 1, compiles
 
 
 @pytest.mark.parametrize("argv,needle", [
