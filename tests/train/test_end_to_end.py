@@ -114,3 +114,18 @@ def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
 def test_evaluate_bad_checkpoint_is_one_line(tmp_path, capsys):
     assert eval_main(["--ckpt", str(tmp_path / "none")]) == EXIT_BAD_INPUT
     assert "not a checkpoint" in capsys.readouterr().err
+
+
+def test_a_failed_precompile_is_one_line_and_leaves_the_compile_to_evaluate(capsys):
+    import concurrent.futures as cf
+
+    from cpjax.train.__main__ import _joined
+
+    failed = cf.Future()
+    failed.set_exception(MemoryError("out of host memory"))
+    assert _joined(failed) is None
+    err = capsys.readouterr().err
+    assert err == "evaluation programs not compiled ahead (MemoryError: out of host memory); compiling them now\n"
+    done = cf.Future()
+    done.set_result((3, 61.04))
+    assert _joined(done) == {"programs": 3, "seconds": 61.0}
