@@ -40,7 +40,7 @@ def inputs(net, batch: int, key):
     s = net.image_size
     views1 = jax.random.uniform(k1, (batch, policy.N_VIEWS, s, s, 10), minval=-1.0, maxval=1.0)
     views2 = jax.random.uniform(k2, (batch, policy.N_VIEWS, s, s, 10), minval=-1.0, maxval=1.0)
-    proprio = jax.random.uniform(k3, (batch, 4))
+    proprio = jax.random.uniform(k3, (batch, 11)).at[:, 7:11].set(jnp.array([0.0, 1.0, 0.0, 0.0]))  # rollout.PROPRIO_LAYOUT
     tok, mask = text.tokenize([INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(batch)], net.text_len,
                               net.text_vocab)
     uv2 = jax.random.uniform(k4, (batch, policy.N_VIEWS, 2), minval=0.0, maxval=s - 1.0)

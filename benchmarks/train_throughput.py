@@ -94,7 +94,8 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
         rgb=rng.integers(0, 255, (n, 4, hw, hw, 3), dtype=np.uint8),
         depth=np.broadcast_to(depth.astype(np.float32), (n, 4, hw, hw)).copy(),
         intrinsics=np.broadcast_to(K, (n, 4, 3, 3)).copy(), cam2world=np.broadcast_to(c2w, (n, 4, 4, 4)).copy(),
-        proprio=rng.uniform(0, 1, (n, 4)).astype(np.float32), action=act, tokens=tok, token_mask=mask,
+        proprio=np.concatenate([rng.uniform(0, 1, (n, 4)), act[:, :7]], -1).astype(np.float32),  # rollout.PROPRIO_LAYOUT
+        action=act, tokens=tok, token_mask=mask,
         task=np.zeros(n, np.int32))
 
 

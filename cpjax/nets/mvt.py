@@ -1,6 +1,6 @@
 """RVT-2's multi-view transformer (one stage), as pure functions.
 
-views [B, V, S, S, 10] (xyz, rgb, depth, pixel location) and proprioception [B, 4] become
+views [B, V, S, S, 10] (xyz, rgb, depth, pixel location) and proprioception [B, P] become
 patch tokens (a 1x1 conv, a p x p stride-p conv, proprioception concatenated to every patch),
 go through within-view attention (each view alone), then joint attention over the language
 tokens and all views' tokens, and come out as
@@ -19,7 +19,8 @@ import jax.numpy as jnp
 from cpjax.nets import layers
 
 VIEW_CHANNELS = 10  # xyz (3), rgb (3), depth (1), pixel location (3)
-PROPRIO = 4  # gripper open, two finger widths, keyframe index
+PROPRIO = 4  # gripper open, two finger widths, keyframe index (RVT-2's)
+HAND_FEATURES = 9  # with NetConfig.hand_pose: the hand's cube-frame position (3), sin and cos of its Euler angles (6)
 MAX_KEYFRAMES = 25  # episodes have at most 25 keyframe steps
 # The keyframe index gets a learnt embedding rather than a scaled scalar: it is the only cue
 # of progress through a multi-step instruction ("push A, then B"), and as a scalar k / 25 the
@@ -64,6 +65,15 @@ class NetConfig:
     scan_blocks: bool = True
     # Attention: "auto" (cuDNN's fused attention on a GPU in bf16, else XLA's), "xla", "cudnn".
     attention: str = "auto"
+    # Also give the network the hand's current pose (not in RVT-2, whose proprioception is
+    # gripper state and time only; 3D Diffuser Actor's is the pose): many keyposes keep the
+    # current orientation (a push, a lift), which RVT-2 must otherwise read from the views.
+    hand_pose: bool = False
+
+    @property
+    def proprio_size(self) -> int:
+        """Width of the proprioception `mvt` takes: PROPRIO, then HAND_FEATURES with hand_pose."""
+        return PROPRIO + (HAND_FEATURES if self.hand_pose else 0)
 
     @property
     def tokens(self) -> int:
@@ -107,7 +117,7 @@ def init_mvt(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> MVTParams:
         inp_norm=layers.init_norm(c),
         patch=layers.init_conv(ks[1], p, c, c),
         patch_norm=layers.init_norm(c),
-        proprio=layers.init_linear(ks[2], PROPRIO - 1, c),
+        proprio=layers.init_linear(ks[2], cfg.proprio_size - 1, c),
         step_embed=jax.random.normal(jax.random.fold_in(ks[2], 1), (MAX_KEYFRAMES, c), jnp.float32),
         to_width=layers.init_linear(ks[3], 2 * c, d),
         pos=0.02 * jax.random.normal(ks[4], (n_views, cfg.tokens, d), jnp.float32),
@@ -139,12 +149,15 @@ def _stem(p: MVTParams, x: jax.Array, patch: int) -> jax.Array:
 
 def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lang_mask: jax.Array,
         cfg: NetConfig) -> MVTOut:
-    """One stage. views [B, V, S, S, 10], proprio [B, 4], lang [B, L, D] token features with
+    """One stage. views [B, V, S, S, 10], proprio [B, cfg.proprio_size] (gripper open, finger
+    widths, keyframe index, then `policy.proprio_input`'s hand features), lang [B, L, D] token features with
     lang_mask [B, L] (False on padding, which must come after every valid token, as
     `text.tokenize` pads). Computes in cfg.dtype; outputs float32 heatmaps."""
     b, v, s, _, ch = views.shape
     if (s, ch) != (cfg.image_size, VIEW_CHANNELS):
         raise ValueError(f"views must be [B, V, {cfg.image_size}, {cfg.image_size}, {VIEW_CHANNELS}], got {views.shape}")
+    if proprio.shape[-1] != cfg.proprio_size:
+        raise ValueError(f"proprio must be [B, {cfg.proprio_size}] (hand_pose={cfg.hand_pose}), got {proprio.shape}")
     dt = cfg.dtype
     p = layers.cast(p, dt)
     g = s // cfg.patch  # tokens a side
@@ -152,7 +165,8 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         stem = jax.checkpoint(_stem, static_argnums=(2,)) if cfg.remat else _stem
         x = stem(p, views.reshape(b * v, s, s, ch).astype(dt), cfg.patch).reshape(b, v, g * g, -1)
         k = jnp.clip(jnp.round(proprio[:, 3]).astype(jnp.int32), 0, MAX_KEYFRAMES - 1)
-        pr = layers.linear(p.proprio, proprio[:, :3].astype(dt)) + p.step_embed[k]  # [B, C]
+        state = jnp.concatenate([proprio[:, :3], proprio[:, PROPRIO:]], axis=-1)  # all but the index
+        pr = layers.linear(p.proprio, state.astype(dt)) + p.step_embed[k]  # [B, C]
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]
     remat_blocks = cfg.remat and cfg.remat_blocks

@@ -74,6 +74,21 @@ def stage2_views(cloud: cl.Cloud, centre: jax.Array, cfg: NetConfig):
 # --- forward ----------------------------------------------------------------------------------
 
 
+def proprio_input(proprio: jax.Array, cfg: NetConfig) -> jax.Array:
+    """The stages' proprioception [B, cfg.proprio_size] from an observation's [B, 11]
+    (`rollout.PROPRIO_LAYOUT`): gripper open, finger widths and keyframe index; with
+    cfg.hand_pose also the hand's position in cube units and the sine and cosine of its
+    extrinsic xyz Euler angles (those of the rotation bins, so that keeping the current
+    orientation is a short step for the heads). Without hand_pose a [B, 4] input will do."""
+    if not cfg.hand_pose:
+        return proprio[:, :mvt.PROPRIO]
+    if proprio.shape[-1] < 11:
+        raise ValueError(f"hand_pose needs proprio [B, 11] with the hand's pose, got {proprio.shape}")
+    euler = geo.quat_to_euler_xyz(geo.normalize(proprio[:, 7:11]))
+    return jnp.concatenate([proprio[:, :mvt.PROPRIO], cl.normalise(proprio[:, 4:7]), jnp.sin(euler), jnp.cos(euler)], -1)
+
+
+
 def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetConfig) -> jax.Array:
     """Instruction token features [B, L, D]."""
     return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype, cfg.attention)
@@ -88,7 +103,8 @@ class TrainOut(NamedTuple):
 def forward_train(params: PolicyParams, views1, views2, proprio, tokens, mask, uv2, rot_bins,
                   cfg: NetConfig) -> TrainOut:
     """Both stages with teacher forcing. views [B, 3, S, S, 10]; uv2 [B, 3, 2] the true point's
-    pixels in stage 2's views; rot_bins [B, 3] the true bins."""
+    pixels in stage 2's views; rot_bins [B, 3] the true bins; proprio as `proprio_input` takes it."""
+    proprio = proprio_input(proprio, cfg)
     # The named scopes label the profiler's kernels (benchmarks/train_throughput.py --profile).
     with jax.named_scope("text"):
         lang = encode(params, tokens, mask, cfg)
@@ -121,6 +137,7 @@ def act(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens
 def infer(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> Inference:
     """`act` with stage 1's point beside the action (for diagnostics: cpjax.train.validate)."""
     cams1 = camlib.static_cameras(cfg.image_size)
+    proprio = proprio_input(proprio, cfg)
     clouds = jax.vmap(lambda *o: cl.to_cube(cl.fuse(*o)))(rgb, depth, intrinsics, cam2world)
     views1 = jax.vmap(lambda c: stage1_views(c, cfg))(clouds)
     lang = encode(params, tokens, mask, cfg)

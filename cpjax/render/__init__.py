@@ -15,7 +15,7 @@ Frames: world metres (cloud.py) vs the normalised cube; cameras, renders and hea
 cube. Pixels: (column, row) with centres at integers.
 """
 
-from cpjax.render.augment import Augmented, augment, fold_yaw, quat_to_euler_bins, yaw_shift_transform
+from cpjax.render.augment import Augmented, augment, fold_yaw, move_pose, quat_to_euler_bins, yaw_shift_transform
 from cpjax.render.cameras import (
     DEFAULT_SIZE,
     STATIC_VIEWS,
@@ -57,7 +57,7 @@ from cpjax.render.views import CHANNELS, NUM_CHANNELS, Views, dynamic_view, pixe
 from cpjax.render.zbuffer import BG_DEPTH, BG_FEAT, kernel_offsets, render, splat
 
 __all__ = [
-    "Augmented", "augment", "fold_yaw", "quat_to_euler_bins", "yaw_shift_transform",
+    "Augmented", "augment", "fold_yaw", "move_pose", "quat_to_euler_bins", "yaw_shift_transform",
     "DEFAULT_SIZE", "STATIC_VIEWS", "VirtualCamera", "camera_at", "dynamic_camera", "pinhole_camera", "project",
     "stack_cameras", "static_cameras", "unproject", "visible", "zoom",
     "SCENE_BOUNDS", "Cloud", "crop", "cube_frame", "denormalise", "fuse", "in_bounds", "is_empty", "normalise",

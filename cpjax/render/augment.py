@@ -73,6 +73,14 @@ def fold_yaw(quat: jax.Array, period: jax.Array) -> jax.Array:
     return _turned(quat, -jnp.floor((yaw + period / 2) / period) * period)
 
 
+def move_pose(transform: jax.Array, position: jax.Array, quat: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """A pose carried by an augmentation's yaw-and-shift `transform` ([4, 4], Augmented.transform)
+    as the scene is: position [3] world metres, quat [4] (w, x, y, z) turned about the world z
+    (composed on the left, as the action's). Returns (position, quat), w >= 0."""
+    yaw = jnp.arctan2(transform[1, 0], transform[0, 0])
+    return transform[:3, :3] @ position + transform[:3, 3], _turned(quat, yaw)
+
+
 def _turned(quat: jax.Array, yaw: jax.Array) -> jax.Array:
     """[4] unit quaternion `quat` turned by `yaw` about the world z (composed on the left), w >= 0."""
     q = geo.normalize(geo.quat_mul(geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), yaw), quat))

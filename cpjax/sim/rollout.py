@@ -6,7 +6,8 @@ argument was 40x slower on the CPU, see DESIGN.md), and the per-env fields an ep
 (fixed bodies' positions) are swapped in with `Model.replace`.
 
 A demonstration records, before each keyframe k: the four cameras' RGB-D and parameters,
-proprioception (gripper open, the two finger widths, k) and the action (keyframe k); and along
+proprioception (gripper open, the two finger widths, k, the hand's pose) and the action
+(keyframe k); and along
 every executed motion, wrist-camera frames with the end-effector's 3D position every
 `record_every` substeps (the dynamic-view stream pretrains on these).
 """
@@ -53,7 +54,14 @@ class Observation(NamedTuple):
     depth: jax.Array  # float32 [4, H, W], metres, z along the optical axis, 0 = no hit
     intrinsics: jax.Array  # [4, 3, 3]
     cam2world: jax.Array  # [4, 4, 4], OpenCV
-    proprio: jax.Array  # [4]: gripper open, finger widths (2), keyframe index
+    proprio: jax.Array  # [11]: gripper open, finger widths (2), keyframe index, then the hand's
+    # (tool centre point's) world position (3) and orientation (4, w x y z): PROPRIO_LAYOUT
+
+
+# Where each quantity sits in `Observation.proprio` (and in a dataset's "proprio" field).
+PROPRIO_LAYOUT = {"gripper_open": slice(0, 1), "fingers": slice(1, 3), "keyframe": slice(3, 4),
+                  "hand_pos": slice(4, 7), "hand_quat": slice(7, 11)}
+PROPRIO_SIZE = 11
 
 
 class WristFrames(NamedTuple):
@@ -87,7 +95,8 @@ def observe(world: scene.World, st: EnvState, cfg: RolloutConfig) -> Observation
     fingers = d.qpos[world.finger_qadr]
     n_arm = len(world.arm_qadr)
     grip_open = (d.ctrl[n_arm] > 0.5 * 0.04).astype(jnp.float32)
-    proprio = jnp.concatenate([grip_open[None], fingers, st.k.astype(jnp.float32)[None]])
+    hand_pos, hand_quat = control.tcp_pose(d, control.robot_of(world.mjx_model))
+    proprio = jnp.concatenate([grip_open[None], fingers, st.k.astype(jnp.float32)[None], hand_pos, hand_quat])
     if cfg.render:
         fr = camera.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
         return Observation(fr.rgb, fr.depth, fr.K, fr.cam2world, proprio)

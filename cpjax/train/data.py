@@ -36,7 +36,7 @@ class Samples(NamedTuple):
     depth: jax.Array  # float32 [N, 4, H, W]
     intrinsics: jax.Array  # [N, 4, 3, 3]
     cam2world: jax.Array  # [N, 4, 4, 4]
-    proprio: jax.Array  # [N, 4]
+    proprio: jax.Array  # [N, 11]: rollout.PROPRIO_LAYOUT
     action: jax.Array  # [N, 9]: translation, quaternion (w, x, y, z), gripper open, ignore collision
     tokens: jax.Array  # int32 [N, L]
     token_mask: jax.Array  # bool [N, L]

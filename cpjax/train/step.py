@@ -22,7 +22,7 @@ from cpjax import geometry as geo
 from cpjax import optim
 from cpjax.losses import ActionLogits, ActionTargets, action_loss, soft_cross_entropy
 from cpjax.nets import layers, policy
-from cpjax.render.augment import augment as augment_cloud, fold_yaw
+from cpjax.render.augment import augment as augment_cloud, fold_yaw, move_pose
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
@@ -72,6 +72,7 @@ class Prepared(NamedTuple):
     rot_bins: jax.Array  # int32 [B, 3]
     gripper: jax.Array  # int32 [B]
     collision: jax.Array  # int32 [B]
+    proprio: jax.Array  # [B, P] the samples' proprioception, its hand pose moved with the scene
 
 
 def yaw_periods(tasks: tuple[str, ...]) -> jax.Array:
@@ -86,13 +87,22 @@ def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Pre
     k_aug, k_noise = jax.random.split(key)
     cloud = cl.fuse(s.rgb, s.depth, s.intrinsics, s.cam2world, bounds=None)  # world, every hit
     trans, quat = s.action[:3], s.action[3:7]
+    proprio = s.proprio
     if train:
         aug = augment_cloud(k_aug, cloud.xyz, trans, quat, cloud.valid, max_shift=t.aug_translation,
                              max_yaw=math.radians(t.aug_yaw))
         cloud = cl.Cloud(aug.points, cloud.rgb, aug.valid)
         trans, quat = aug.translation, aug.quat
+        has_hand = proprio.shape[-1] >= 11  # rollout.PROPRIO_LAYOUT (test fakes may carry only the first 4)
+        if has_hand:
+            hand_pos, hand_quat = move_pose(aug.transform, proprio[4:7], proprio[7:11])
         if t.fold_yaw:
-            quat = fold_yaw(quat, yaw_periods(t.task_list)[s.task])
+            period = yaw_periods(t.task_list)[s.task]
+            quat = fold_yaw(quat, period)
+            if has_hand:  # the same fold, so a turned scene's hand reads as the expert's range does
+                hand_quat = fold_yaw(hand_quat, period)
+        if has_hand:
+            proprio = jnp.concatenate([proprio[:4], hand_pos, hand_quat])
     cloud = cl.to_cube(cl.crop(cloud))
     point = cl.normalise(trans)
     cams1 = camlib.static_cameras(net.image_size)
@@ -102,12 +112,12 @@ def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Pre
     uv2 = hmlib.project_point(cams2, point)[0]
     return Prepared(views1, views2, hmlib.heatmap_targets(cams1, point), hmlib.heatmap_targets(cams2, point), uv2,
                     geo.quat_to_euler_bins(quat, net.rot_bins), (s.action[7] > 0.5).astype(jnp.int32),
-                    (s.action[8] > 0.5).astype(jnp.int32))
+                    (s.action[8] > 0.5).astype(jnp.int32), proprio)
 
 
 def loss_fn(params, batch: data.Samples, prep: Prepared, cfg):
     """Stage 1's heatmap CE + stage 2's action loss (heatmaps, rotation, gripper, collision)."""
-    out = policy.forward_train(params, prep.views1, prep.views2, batch.proprio, batch.tokens, batch.token_mask,
+    out = policy.forward_train(params, prep.views1, prep.views2, prep.proprio, batch.tokens, batch.token_mask,
                                prep.uv2, prep.rot_bins, cfg.net)
     b, v = out.heat1.shape[:2]
     trans1 = jnp.mean(soft_cross_entropy(out.heat1.reshape(b, v, -1), prep.targets1.reshape(b, v, -1)))

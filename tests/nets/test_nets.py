@@ -120,6 +120,31 @@ def test_mvt_heads_and_policy_shapes():
     np.testing.assert_allclose(o2.heatmap, o.heatmap, atol=1e-5)
 
 
+def test_hand_pose_reaches_the_network_only_when_asked():
+    """With net.hand_pose the hand's pose (proprio[:, 4:11]) changes the heatmaps; without it,
+    RVT-2's four entries are all the network reads. A proprioception without the pose, or of
+    the wrong width, is refused by name."""
+    views, p4, tok, mask = _inputs()
+    pose = jnp.array([[0.3, 0.1, 0.9, 0.0, 1.0, 0.0, 0.0], [0.2, -0.2, 1.0, 0.0, 0.9239, 0.3827, 0.0]])
+    p11 = jnp.concatenate([p4, pose], -1)
+    p11b = p11.at[:, 4].add(0.1).at[:, 7:11].set(jnp.array([0.0, 0.0, 1.0, 0.0]))
+    for hand in (False, True):
+        cfg = dataclasses.replace(CFG, hand_pose=hand)
+        params = policy.init_policy(KEY, cfg)
+
+        def heat(pr, cfg=cfg, params=params):
+            lang = policy.encode(params, tok, mask, cfg)
+            return mvt.mvt(params.stage1, views, policy.proprio_input(pr, cfg), lang, mask, cfg).heatmap
+
+        assert policy.proprio_input(p11, cfg).shape == (2, cfg.proprio_size)
+        moved = float(jnp.max(jnp.abs(heat(p11) - heat(p11b))))
+        assert (moved > 1e-4) == hand, moved
+    with pytest.raises(ValueError, match="hand_pose needs proprio"):
+        policy.proprio_input(p4, cfg)
+    with pytest.raises(ValueError, match="proprio must be"):
+        mvt.mvt(params.stage1, views, p4, policy.encode(params, tok, mask, cfg), mask, cfg)
+
+
 def test_pointwise_group_norm_is_the_conv_then_the_norm():
     # The stem's 1x1 conv + group norm from the input's moments is the conv followed by the
     # norm: equal in float32 (values, and gradients for the weights and the norm), and in

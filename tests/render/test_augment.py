@@ -109,6 +109,19 @@ def test_dynamic_view_moves_with_the_scene():
         np.testing.assert_allclose(np.asarray(x)[ok], np.asarray(y)[ok], atol=2e-3)
 
 
+def test_move_pose_moves_a_pose_as_augment_moves_the_target():
+    """The hand's pose, moved by the augmentation's transform, is where the augmentation put
+    the target when the two were one pose: proprioception and label stay consistent."""
+    pts = jnp.zeros((4, 3)) + jnp.array([0.2, 0.0, 1.0])
+    t = jnp.array([0.3, -0.1, 0.9])
+    q = geo.euler_xyz_to_quat(jnp.array([math.pi, 0.1, 0.4]))
+    for seed in range(5):
+        a = rd.augment(jax.random.PRNGKey(seed), pts, t, q)
+        pos, quat = rd.move_pose(a.transform, t, q)
+        np.testing.assert_allclose(pos, a.translation, atol=1e-5)
+        assert abs(float(jnp.dot(quat, a.quat))) > 1 - 1e-6  # one rotation (q and -q alike)
+
+
 def test_euler_bins_round_trip():
     rng = np.random.default_rng(3)
     e = rng.uniform(-math.pi, math.pi, (500, 3)) * np.array([1.0, 0.45, 1.0])  # away from gimbal lock

@@ -93,6 +93,20 @@ def test_expert_succeeds(task_env):
     assert ((n >= 1) & (n <= task.max_keyframes)).all()
 
 
+def test_proprio_holds_the_hand_at_the_previous_keypose(task_env):
+    """Proprioception's hand pose (rollout.PROPRIO_LAYOUT) before keyframe k is where the
+    executor took the hand, keypose k - 1 (the executor's IK reaches it to well under a
+    millimetre and a degree in these demos: 5 mm and 2 degrees leave room for contact)."""
+    _, _, _, _, demo = task_env
+    p, a, n = np.asarray(demo.obs.proprio), np.asarray(demo.action), np.asarray(demo.n_keyframes)
+    assert p.shape[-1] == rollout.PROPRIO_SIZE
+    for e in range(SEEDS):
+        pos = np.linalg.norm(p[e, 1:n[e], 4:7] - a[e, :n[e] - 1, :3], axis=-1)
+        cos_half = np.abs(np.sum(p[e, 1:n[e], 7:11] * a[e, :n[e] - 1, 3:7], -1))
+        deg = np.degrees(2 * np.arccos(np.clip(cos_half, 0.0, 1.0)))
+        assert (pos < 5e-3).all() and (deg < 2.0).all(), (e, pos, deg)
+
+
 def _template_regex(template: str) -> str:
     # "push the {c1} button[, then ...]" -> optional groups for [...], a word for {field}.
     rx = re.escape(template).replace(r"\[", "(?:").replace(r"\]", ")?")

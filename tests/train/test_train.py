@@ -48,10 +48,14 @@ def _episode(rng, n_kf=3, k=4):
     act[:, :3] = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (k, 3))
     act[:, 3:7] = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (k, 3)))))
     act[:, 7] = rng.integers(0, 2, k)
+    # Proprioception as rollout.PROPRIO_LAYOUT: gripper and fingers, index, then the hand at
+    # the previous keypose (the first at a fixed home pose), as a real demo records it.
+    hand = np.concatenate([[[0.25, 0.0, 1.45, 0.0, 1.0, 0.0, 0.0]], act[:-1, :7]])
+    proprio = np.concatenate([rng.uniform(0, 1, (k, 4)), hand], -1).astype(np.float32)
     return {"rgb": np.broadcast_to(rgb, (k,) + rgb.shape).copy(), "depth": np.broadcast_to(depth, (k,) + depth.shape).copy(),
             "intrinsics": np.broadcast_to(K, (k, 4, 3, 3)).astype(np.float32).copy(),
             "cam2world": np.broadcast_to(c2w, (k, 4, 4, 4)).copy(),
-            "proprio": rng.uniform(0, 1, (k, 4)).astype(np.float32), "action": act,
+            "proprio": proprio, "action": act,
             "n_keyframes": np.int32(n_kf), "success": np.bool_(True)}
 
 
@@ -139,6 +143,21 @@ def test_prepared_views_and_targets(demos):
     np.testing.assert_allclose(p.uv2, 7.5, atol=1e-4)
     np.testing.assert_allclose(jnp.sum(p.targets2, (-2, -1)), 1.0, rtol=1e-5)
     assert int(jnp.sum(p.views1[..., 6] >= 0)) > 50  # the plane is drawn (depth >= 0 where hit)
+
+
+def test_augmented_hand_pose_keeps_a_kept_orientation(demos):
+    """A keypose that keeps the hand's orientation (a push, a lift) still keeps it after the
+    yaw augmentation and stack_blocks' quarter-turn fold: the prepared hand pose and the
+    rotation target fall in the same bins, for every draw."""
+    cfg = tiny_config(aug_yaw=45.0, fold_yaw=True)
+    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    s = jax.tree.map(lambda x: jnp.asarray(x[-1]), samples)  # a stack_blocks sample
+    assert int(s.task) == 1
+    s = s._replace(proprio=s.proprio.at[7:11].set(s.action[3:7]))
+    preps = jax.vmap(lambda k: prepare_one(k, s, cfg))(jax.random.split(jax.random.PRNGKey(3), 32))
+    hand_bins = geo.quat_to_euler_bins(preps.proprio[:, 7:11], cfg.net.rot_bins)
+    np.testing.assert_array_equal(hand_bins, preps.rot_bins)
+    assert len(np.unique(np.asarray(preps.rot_bins[:, 2]))) > 4  # the draws turned the scene
 
 
 def test_train_step_compiles_once_and_lowers_the_loss(compiled):
