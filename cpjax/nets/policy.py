@@ -88,7 +88,6 @@ def proprio_input(proprio: jax.Array, cfg: NetConfig) -> jax.Array:
     return jnp.concatenate([proprio[:, :mvt.PROPRIO], cl.normalise(proprio[:, 4:7]), jnp.sin(euler), jnp.cos(euler)], -1)
 
 
-
 def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetConfig) -> jax.Array:
     """Instruction token features [B, L, D]."""
     return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype, cfg.attention)

@@ -26,6 +26,7 @@ from cpjax.render.augment import augment as augment_cloud, fold_yaw, move_pose
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
+from cpjax.sim.rollout import PROPRIO_LAYOUT, PROPRIO_SIZE
 from cpjax.sim.tasks import get_task
 from cpjax.train import data
 from cpjax.train.distributed import global_array
@@ -93,16 +94,17 @@ def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Pre
                              max_yaw=math.radians(t.aug_yaw))
         cloud = cl.Cloud(aug.points, cloud.rgb, aug.valid)
         trans, quat = aug.translation, aug.quat
-        has_hand = proprio.shape[-1] >= 11  # rollout.PROPRIO_LAYOUT (test fakes may carry only the first 4)
+        has_hand = proprio.shape[-1] == PROPRIO_SIZE  # (test fakes may carry only the first 4 entries)
+        pos_at, quat_at = PROPRIO_LAYOUT["hand_pos"], PROPRIO_LAYOUT["hand_quat"]
         if has_hand:
-            hand_pos, hand_quat = move_pose(aug.transform, proprio[4:7], proprio[7:11])
+            hand_pos, hand_quat = move_pose(aug.transform, proprio[pos_at], proprio[quat_at])
         if t.fold_yaw:
             period = yaw_periods(t.task_list)[s.task]
             quat = fold_yaw(quat, period)
             if has_hand:  # the same fold, so a turned scene's hand reads as the expert's range does
                 hand_quat = fold_yaw(hand_quat, period)
         if has_hand:
-            proprio = jnp.concatenate([proprio[:4], hand_pos, hand_quat])
+            proprio = proprio.at[pos_at].set(hand_pos).at[quat_at].set(hand_quat)
     cloud = cl.to_cube(cl.crop(cloud))
     point = cl.normalise(trans)
     cams1 = camlib.static_cameras(net.image_size)
