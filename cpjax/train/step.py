@@ -81,6 +81,20 @@ def yaw_periods(tasks: tuple[str, ...]) -> jax.Array:
     return jnp.asarray([2.0 * math.pi / get_task(n).yaw_symmetry for n in tasks], jnp.float32)
 
 
+def _moved_hand(proprio: jax.Array, transform: jax.Array, period) -> jax.Array:
+    """Proprioception [PROPRIO_SIZE] with the hand's pose carried by the augmentation's
+    `transform` and, given a yaw `period`, folded as the label is: a keypose that keeps the
+    hand's orientation keeps it in the augmented scene."""
+    if proprio.shape[-1] != PROPRIO_SIZE:
+        raise ValueError(f"net.hand_pose needs demos that record the hand (proprio [{PROPRIO_SIZE}]), "
+                         f"got proprio {proprio.shape}: regenerate the demos")
+    pos_at, quat_at = PROPRIO_LAYOUT["hand_pos"], PROPRIO_LAYOUT["hand_quat"]
+    pos, quat = move_pose(transform, proprio[pos_at], proprio[quat_at])
+    if period is not None:
+        quat = fold_yaw(quat, period)
+    return proprio.at[pos_at].set(pos).at[quat_at].set(quat)
+
+
 def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Prepared:
     """Fuse, augment (train), crop, render stage 1 and (about the noisy true point) stage 2.
     One sample (vmap this)."""
@@ -94,17 +108,11 @@ def prepare_one(key: jax.Array, s: data.Samples, cfg, train: bool = True) -> Pre
                              max_yaw=math.radians(t.aug_yaw))
         cloud = cl.Cloud(aug.points, cloud.rgb, aug.valid)
         trans, quat = aug.translation, aug.quat
-        has_hand = proprio.shape[-1] == PROPRIO_SIZE  # (test fakes may carry only the first 4 entries)
-        pos_at, quat_at = PROPRIO_LAYOUT["hand_pos"], PROPRIO_LAYOUT["hand_quat"]
-        if has_hand:
-            hand_pos, hand_quat = move_pose(aug.transform, proprio[pos_at], proprio[quat_at])
-        if t.fold_yaw:
-            period = yaw_periods(t.task_list)[s.task]
+        period = yaw_periods(t.task_list)[s.task] if t.fold_yaw else None
+        if period is not None:
             quat = fold_yaw(quat, period)
-            if has_hand:  # the same fold, so a turned scene's hand reads as the expert's range does
-                hand_quat = fold_yaw(hand_quat, period)
-        if has_hand:
-            proprio = proprio.at[pos_at].set(hand_pos).at[quat_at].set(hand_quat)
+        if net.hand_pose:  # the hand moves, and folds, with the scene and the label
+            proprio = _moved_hand(proprio, aug.transform, period)
     cloud = cl.to_cube(cl.crop(cloud))
     point = cl.normalise(trans)
     cams1 = camlib.static_cameras(net.image_size)

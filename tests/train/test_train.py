@@ -150,6 +150,7 @@ def test_augmented_hand_pose_keeps_a_kept_orientation(demos):
     yaw augmentation and stack_blocks' quarter-turn fold: the prepared hand pose and the
     rotation target fall in the same bins, for every draw."""
     cfg = tiny_config(aug_yaw=45.0, fold_yaw=True)
+    cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, hand_pose=True))
     samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
     s = jax.tree.map(lambda x: jnp.asarray(x[-1]), samples)  # a stack_blocks sample
     assert int(s.task) == 1
