@@ -24,6 +24,11 @@ SCHEMA = 1
 # net.remat_blocks and net.remat_policy change only what the backward pass stores, net.attention and
 # net.scan_blocks only how the same function is computed; none the parameters).
 RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "eval.", "net.remat", "net.attention", "net.scan_blocks")
+# Config fields added after checkpoints were first written, each with the value that does what
+# the code did before the field existed: `read_meta` gives a checkpoint that lacks one this
+# value, so it restores, resumes and evaluates as what it is (a field missing from here reads
+# as None, which matches no config).
+ADDED_FIELDS = {"train.fold_yaw": False, "net.hand_pose": False}
 
 
 class CheckpointError(ValueError):
@@ -81,6 +86,9 @@ def read_meta(path: str | os.PathLike) -> dict:
         raise CheckpointError(f"{f}: unreadable checkpoint metadata ({e})") from None
     if meta.get("schema") != SCHEMA:
         raise CheckpointError(f"{f}: checkpoint schema {meta.get('schema')!r}, this code reads {SCHEMA}")
+    if not isinstance(meta.get("config"), dict):
+        raise CheckpointError(f"{f}: checkpoint metadata without a config")
+    meta["config"] = {**ADDED_FIELDS, **meta["config"]}
     return meta
 
 

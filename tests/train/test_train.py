@@ -201,20 +201,41 @@ def test_checkpoint_from_another_config_is_refused(compiled, tmp_path):
         checkpoint.restore(tmp_path / "nothing", init_state(cfg), cfg)
 
 
-def test_checkpoint_predating_a_training_field_is_not_resumed_but_evaluates(compiled, tmp_path):
-    """A checkpoint written before a training field existed (its config lacks the field) may
-    not be resumed (training would change under it), but its network still restores for
-    evaluation, which checks the net.* fields only."""
-    cfg, *_ = compiled
-    checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
-    meta_file = tmp_path / "ck" / "meta.json"
+def _without(ck, *fields):
+    """Edit a checkpoint's meta.json as if it had been written before `fields` existed."""
+    meta_file = ck / "meta.json"
     meta = json.loads(meta_file.read_text())
-    del meta["config"]["train.fold_yaw"]
+    for f in fields:
+        del meta["config"][f]
     meta_file.write_text(json.dumps(meta))
-    with pytest.raises(checkpoint.CheckpointError, match="train.fold_yaw=None"):
+
+
+def test_checkpoint_predating_a_field_reads_as_the_code_before_it(compiled, tmp_path):
+    """A checkpoint written before a field existed reads as what the code did then
+    (checkpoint.ADDED_FIELDS). Before train.fold_yaw, augmented labels were not folded, so such
+    a checkpoint is not resumed under today's fold (training would change under it) but its
+    network still evaluates (net.* fields only). Before net.hand_pose, the network read no hand
+    pose: such a checkpoint resumes and evaluates as one made with hand_pose off. A field
+    missing from the checkpoint and not listed matches no config."""
+    from cpjax.train.__main__ import config_from_checkpoint
+
+    cfg, *_ = compiled
+    assert cfg.train.fold_yaw and not cfg.net.hand_pose
+    checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
+    _without(tmp_path / "ck", "train.fold_yaw", "net.hand_pose")
+    with pytest.raises(checkpoint.CheckpointError, match="train.fold_yaw=False, this config has train.fold_yaw=True"):
         checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg)
     params = checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg, only="net.").params
     assert _leaves_equal(params, init_state(cfg).params)
+    back = config_from_checkpoint(tmp_path / "ck")
+    assert back.net == cfg.net and not back.train.fold_yaw
+
+    unfolded = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold_yaw=False))
+    assert int(checkpoint.restore(tmp_path / "ck", init_state(unfolded), unfolded).step) == 0
+
+    _without(tmp_path / "ck", "net.width")
+    with pytest.raises(checkpoint.CheckpointError, match="net.width=None"):
+        checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg, only="net.")
 
 
 def test_loop_logs_checkpoints_and_resumes(demos, tmp_path):
