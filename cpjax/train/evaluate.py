@@ -128,6 +128,9 @@ def _run_sweep(fn, args, variations, episodes: int, seeds: int, video: int):
     result = {
         "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
         "per_seed": [float(x) for x in per_seed], "episodes": episodes, "seeds": seeds,
+        # [seeds][episodes]: 1 where the episode succeeded, and the keyframe steps it took
+        "per_episode": {"success": succ.astype(int).tolist(),
+                        "steps": np.asarray(out.steps).reshape(seeds, episodes).tolist()},
         "mean_steps": float(np.mean(out.steps)), "failed_actions": int(np.sum(out.failed)),
         "per_variation": per_var, "seconds": round(dt, 2),
     }

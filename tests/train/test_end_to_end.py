@@ -81,6 +81,34 @@ def test_evaluate_cli_reads_the_checkpoint(run, capsys):
     assert again["per_seed"] == pipeline["per_seed"] and again["per_variation"] == pipeline["per_variation"]
 
 
+def test_an_episode_scores_the_same_wherever_it_sits_in_the_sweep(run):
+    # A sweep steps all its episodes side by side in one program, so an episode's outcome must
+    # depend on its key alone, never on its batch position or its neighbours. Seeds 1000 and
+    # 2000 (eval.seed 1000, 5 episodes x 2 seeds: the pipeline's batch of 10, so its compiled
+    # program) put seed 2000's episodes at positions 5-9; eval.seed 2000 puts the same keys at
+    # positions 0-4, beside other episodes (one more compile).
+    import dataclasses
+
+    from cpjax.train import checkpoint
+    from cpjax.train.__main__ import config_from_checkpoint
+    from cpjax.train.evaluate import evaluate
+    from cpjax.train.step import init_state
+
+    _, _, base, _ = run
+    cfg = config_from_checkpoint(base / "run" / "checkpoint")
+    params = checkpoint.restore(base / "run" / "checkpoint", init_state(cfg), cfg, only="net.").params
+    first, _ = evaluate(params, cfg, ("push_buttons",), 5, 2)
+    shifted = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1000))
+    then, _ = evaluate(params, shifted, ("push_buttons",), 5, 2)
+    # Success and the keyframe steps taken (which differ from episode to episode, so the
+    # comparison holds even where every episode fails).
+    a, b = first["push_buttons"]["per_episode"], then["push_buttons"]["per_episode"]
+    assert a["success"][1] == b["success"][0] and a["steps"][1] == b["steps"][0], (a, b)
+    # The pipeline's sweep (10 episodes of seed 1000) begins with the same 5 episodes.
+    p = json.loads((base / "run" / "results.json").read_text())["push_buttons"]["per_episode"]
+    assert p["success"][0][:5] == a["success"][0] and p["steps"][0][:5] == a["steps"][0], (p, a)
+
+
 def test_evaluation_compiles_while_training_runs(run):
     # The evaluation's one program (push_buttons) compiled in the precompile thread, started
     # before training; the sweep after training found it compiled and compiled nothing.
