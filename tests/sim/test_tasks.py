@@ -1,6 +1,7 @@
 """Each task on the CPU: deterministic sampling, success false at reset and true after the
 expert, and an instruction for every variation."""
 
+import math
 import re
 
 import jax
@@ -165,3 +166,26 @@ def test_pair_cap_keeps_the_touching_pairs():
     assert len({(a, b) for a, b, _ in want if a != b and capped.mj_model.geom_type[a] == capped.mj_model.geom_type[b]}) == 3  # 0-1, 0-2, 1 over 2's edge
     assert got == want
     assert touching(too_few) != want  # a cap under the touching pairs does lose contacts
+
+
+def test_slide_block_layout_is_reachable():
+    """slide_block places one rigid layout (block and targets) anywhere in REGION at any yaw in
+    [-YAW_RANGE, YAW_RANGE): the executor's IK must reach every keypose of every variation's
+    pushes there. Reach fails first at the region's edges (benchmarks/slide_block_reach.py maps
+    it), so the corners and edge midpoints are checked at 12 yaws, with all four variations."""
+    from cpjax.sim.tasks import slide_block as sb
+
+    world = TASKS["slide_block_to_color_target"].world()
+    (x0, x1), (y0, y1) = sb.REGION
+    pts = [(x, y) for x in (x0, (x0 + x1) / 2, x1) for y in (y0, (y0 + y1) / 2, y1) if (x, y) != ((x0 + x1) / 2, (y0 + y1) / 2)]
+    yaws = np.linspace(-sb.YAW_RANGE, sb.YAW_RANGE, 12, endpoint=False)
+    o, a, v = (np.asarray(g).reshape(-1) for g in np.meshgrid(np.arange(len(pts)), yaws, np.arange(4), indexing="ij"))
+    origin = jnp.asarray(np.array(pts, np.float32)[o])
+    ok = jax.jit(jax.vmap(lambda o, a, v: sb.path_reachable(world, o, a, v)))(
+        origin, jnp.asarray(a, jnp.float32), jnp.asarray(v, jnp.int32))
+    assert bool(jnp.all(ok)), [(pts[i], float(y), int(k)) for i, y, k, good in zip(o, a, v, np.asarray(ok)) if not good][:5]
+    # The layout is rigid: each target sits at its fixed offset in the block's frame.
+    t = np.asarray(sb.layout_targets(jnp.array([0.2, 0.1]), jnp.float32(0.7)))
+    c, s = math.cos(0.7), math.sin(0.7)
+    local = (t - [0.2, 0.1]) @ np.array([[c, -s], [s, c]])
+    np.testing.assert_allclose(local, sb.LAYOUT, atol=1e-6)
