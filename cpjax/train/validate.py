@@ -3,7 +3,8 @@
 The evaluation sweep says whether episodes succeed; this says by how much each prediction
 misses, and where. Each held-out keyframe's observation (what the four cameras saw before the
 expert's move) goes through the policy, teacher-forced, and its keypose is compared with the
-expert's: the distance of the final point and of stage 1's point (stage 2 sees only a cube of
+expert's (where the task accepts several answers, as any of stack_blocks' unstacked target
+blocks for a grasp, with the nearest: `Task.interchangeable`): the distance of the final point and of stage 1's point (stage 2 sees only a cube of
 a quarter of the scene's side about it), the rotation error up to the task's yaw symmetry,
 and whether the gripper and collision flags agree. Read beside `benchmarks/keypose_noise.py`
 (how much translation error each task's expert tolerates), it tells whether a task fails on
@@ -75,10 +76,36 @@ def rotation_error_deg(pred_quat: np.ndarray, true_quat: np.ndarray, symmetry: i
     return np.degrees(np.min(np.stack(errs), axis=0))
 
 
-def summarise(pred: policy.Inference, samples: data.Samples, symmetry: int, demos: int) -> dict:
+def nearest_accepted(pred_point: np.ndarray, action: np.ndarray, keyframe: np.ndarray,
+                     interchangeable=None) -> np.ndarray:
+    """Index int [N]: for each sample the one of its demo's samples whose keypose is an
+    accepted answer (`Task.interchangeable`; by default the sample itself) nearest to the
+    predicted point. Samples are one task's demos in order, each starting at keyframe 0."""
+    n = len(keyframe)
+    if interchangeable is None:
+        return np.arange(n)
+    starts = np.flatnonzero(keyframe == 0)
+    if n and (len(starts) == 0 or starts[0] != 0):
+        raise ValueError("samples must be whole demos in order, each starting at keyframe 0")
+    ends = np.append(starts[1:], n)
+    out = np.arange(n)
+    for lo, hi in zip(starts, ends):
+        for i in range(lo, hi):
+            cand = lo + np.asarray(interchangeable(int(keyframe[i]), int(hi - lo)), int)
+            out[i] = cand[np.argmin(np.linalg.norm(action[cand, :3] - pred_point[i], axis=-1))]
+    return out
+
+
+def summarise(pred: policy.Inference, samples: data.Samples, symmetry: int, demos: int,
+              interchangeable=None) -> dict:
     """The error figures of one task's held-out samples (host arrays) as a JSON-able dict:
-    overall, and by keyframe index (proprioception's last entry)."""
-    action = np.asarray(samples.action)
+    overall, and by keyframe index (proprioception's last entry). Each prediction is scored
+    against the nearest keypose `interchangeable` accepts (`Task.interchangeable`; default:
+    the expert's own); `other_accepted` is the fraction where that was not the expert's."""
+    k = np.asarray(samples.proprio)[:, 3].round().astype(int)
+    chosen = nearest_accepted(pred.action[:, :3], np.asarray(samples.action), k, interchangeable)
+    other = chosen != np.arange(len(k))
+    action = np.asarray(samples.action)[chosen]
     trans = 1000.0 * np.linalg.norm(pred.action[:, :3] - action[:, :3], axis=-1)  # mm
     stage1 = 1000.0 * np.linalg.norm(pred.point1 - action[:, :3], axis=-1)
     rot = rotation_error_deg(pred.action[:, 3:7], action[:, 3:7], symmetry)
@@ -96,9 +123,9 @@ def summarise(pred: policy.Inference, samples: data.Samples, symmetry: int, demo
             "rotation_within_10deg": round(float(np.mean(rot[m] <= ROT_WITHIN_DEG)), 4),
             "gripper_accuracy": round(float(np.mean(grip[m])), 4),
             "collision_accuracy": round(float(np.mean(coll[m])), 4),
+            "other_accepted": round(float(np.mean(other[m])), 4),
         }
 
-    k = np.asarray(samples.proprio)[:, 3].round().astype(int)
     out = {"demos": demos, **figures(np.ones(len(k), bool))}
     out["per_keyframe"] = {int(i): figures(k == i) for i in np.unique(k)}
     return out
@@ -118,7 +145,8 @@ def validate(params, cfg, data_dir, tasks: tuple[str, ...], first: int, count: i
     for t, name in enumerate(tasks):
         lo, hi = int(index.starts[t]), int(index.starts[t] + index.counts[t])
         out[name] = summarise(policy.Inference(pred.action[lo:hi], pred.point1[lo:hi]),
-                              jax.tree.map(lambda x, lo=lo, hi=hi: x[lo:hi], samples), get_task(name).yaw_symmetry, count)
+                              jax.tree.map(lambda x, lo=lo, hi=hi: x[lo:hi], samples), get_task(name).yaw_symmetry, count,
+                              get_task(name).interchangeable)
     return out
 
 
@@ -135,4 +163,4 @@ def markdown_table(val: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["markdown_table", "predict", "rotation_error_deg", "summarise", "validate"]
+__all__ = ["markdown_table", "nearest_accepted", "predict", "rotation_error_deg", "summarise", "validate"]

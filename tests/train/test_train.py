@@ -52,6 +52,7 @@ def _episode(rng, n_kf=3, k=4):
     # the previous keypose (the first at a fixed home pose), as a real demo records it.
     hand = np.concatenate([[[0.25, 0.0, 1.45, 0.0, 1.0, 0.0, 0.0]], act[:-1, :7]])
     proprio = np.concatenate([rng.uniform(0, 1, (k, 4)), hand], -1).astype(np.float32)
+    proprio[:, 3] = np.arange(k)  # the keyframe index (validation groups samples into demos by it)
     return {"rgb": np.broadcast_to(rgb, (k,) + rgb.shape).copy(), "depth": np.broadcast_to(depth, (k,) + depth.shape).copy(),
             "intrinsics": np.broadcast_to(K, (k, 4, 3, 3)).astype(np.float32).copy(),
             "cam2world": np.broadcast_to(c2w, (k, 4, 4, 4)).copy(),
@@ -331,6 +332,39 @@ def test_summary_counts_planted_errors(demos):
     assert sorted(r["per_keyframe"]) == [0, 1, 2]
     assert r["per_keyframe"][2]["gripper_accuracy"] == 0.0 and r["per_keyframe"][2]["samples"] == 2
     assert r["per_keyframe"][0]["translation_mm_median"] == pytest.approx(3.0, abs=0.01)
+
+
+def test_summary_scores_the_nearest_accepted_keypose():
+    # Two stack_blocks demos stacking 2 and 3 blocks (samples 0-7 and 8-19), keyframe i's
+    # point at x = 0.1 i m. Predictions are the expert's keyposes except: both first grasps
+    # take the demo's last target block (samples 4 and 16), a right answer (any unstacked
+    # block of the colour will do), so no error; demo 2's second grasp is 1 cm off its own
+    # block; demo 1's first lift goes to the second block's grasp point (a lift is not
+    # interchangeable): 30 cm off.
+    from cpjax.sim.tasks import get_task
+
+    task = get_task("stack_blocks")
+    assert task.interchangeable(0, 12) == (0, 4, 8) and task.interchangeable(4, 8) == (4,)
+    assert task.interchangeable(5, 12) == (5,)
+    act = np.zeros((20, 9), np.float32)
+    act[:, 0], act[:, 3] = 0.1 * np.arange(20), 1.0
+    proprio = np.zeros((20, 11), np.float32)
+    proprio[:, 3] = list(range(8)) + list(range(12))
+    samples = data.Samples(None, None, None, None, proprio, act, None, None, None)
+    pred = act.copy()
+    pred[0], pred[8] = act[4], act[16]
+    pred[12, 0] += 0.01
+    pred[1, :3] = act[4, :3]
+    r = validate.summarise(policy.Inference(pred, pred[:, :3]), samples, 4, 2, task.interchangeable)
+    k0, k1, k4 = (r["per_keyframe"][i] for i in (0, 1, 4))
+    assert k0["translation_mm_median"] == 0.0 and k0["other_accepted"] == 1.0
+    assert k4["translation_mm_median"] == pytest.approx(5.0, abs=0.01) and k4["other_accepted"] == 0.0
+    assert k1["translation_mm_median"] == pytest.approx(150.0, abs=0.01)
+    assert r["other_accepted"] == pytest.approx(0.1, abs=1e-4)
+    # Against the expert's keyposes alone the first grasps are 40 and 80 cm off.
+    strict = validate.summarise(policy.Inference(pred, pred[:, :3]), samples, 4, 2)
+    assert strict["per_keyframe"][0]["translation_mm_median"] == pytest.approx(600.0, abs=0.01)
+    assert strict["other_accepted"] == 0.0
 
 
 def test_validate_reads_the_held_out_demos(compiled, demos):

@@ -94,6 +94,13 @@ class Task:
     def textures(self) -> dict[str, int]:
         return {}
 
+    def interchangeable(self, keyframe: int, n_keyframes: int) -> tuple[int, ...]:
+        """The keyframes of one demo (of `n_keyframes`) whose keyposes are as right an answer
+        at `keyframe` as the expert's own, which picked one of them arbitrarily (which of
+        several like blocks to take first); `cpjax.train.validate` scores a prediction against
+        the nearest. Default: the expert's keyframe alone."""
+        return (keyframe,)
+
     def check_variation(self, variation: int) -> int:
         """The variation as an int, or ValueError naming the valid range."""
         v = int(variation)

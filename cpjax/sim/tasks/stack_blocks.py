@@ -101,6 +101,14 @@ class StackBlocks(base.Task):
             ]
         return base.pad_keyframes(kfs, 4 * info.n, self.max_keyframes), 4 * info.n
 
+    def interchangeable(self, keyframe, n_keyframes):
+        """A grasp (keyframe 4 j) may take any target block not yet stacked; the expert takes
+        them in index order, and their places are random. Only the blocks this demo stacks
+        are its keyframes: with n < 4 the other 4 - n target blocks would do too."""
+        if keyframe % 4:
+            return (keyframe,)
+        return tuple(range(keyframe, n_keyframes, 4))
+
     def success(self, world, d, ep):
         ids = jnp.array([world.body(f"block{i}") for i in range(N_TARGET)])
         pos = d.xpos[ids]
