@@ -135,6 +135,23 @@ def test_every_variation_has_its_instruction():
     assert [push.instruction(v).count("button") for v in range(3)] == [1, 2, 3]  # n = 1 + v % 3
 
 
+def test_push_buttons_colours_only_the_named_buttons_by_variation():
+    """The n buttons a variation names keep its colours; the others take two distinct palette
+    colours outside those n, which change from episode to episode (RLBench), so the scene's
+    colours do not give away the variation."""
+    from cpjax.sim.tasks import push_buttons as pb
+
+    draw = jax.jit(jax.vmap(pb.button_colours, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 64)
+    for v in (0, 1, 2, 49):
+        n = 1 + v % 3
+        cs = np.asarray(draw(keys, jnp.int32(v)))
+        assert (cs[:, :n] == pb.VARIATION_COLOURS[v][:n]).all()
+        assert all(len(set(row)) == 3 for row in cs.tolist())  # three distinct colours
+        others = {tuple(row) for row in cs[:, n:].tolist()}
+        assert len(others) == 1 if n == 3 else len(others) > 8  # of 18 (n = 2) or 306 (n = 1) choices
+
+
 def test_pair_cap_keeps_the_touching_pairs():
     """stack_blocks collides only its 14 closest box-box pairs (Task.max_geom_pairs): fewer
     contact slots, and on a state where blocks touch (one stacked on another, a third pressed

@@ -54,7 +54,7 @@ def test_tiny_pipeline_learns_push_buttons(run):
     assert (base / "run" / "results.md").exists() and (base / "run" / "checkpoint" / "meta.json").exists()
     # Validation on the 8 held-out demos (2 to 6 keyframes each): every keyframe was scored.
     # The presses (odd keyframes: straight down from the hover pose the policy sees the hand
-    # at) are the easy part: the README's run put 12 of 13 within 1 cm (medians under 3 mm), while
+    # at) are the easy part: the README's run put all 13 within 1 cm (medians under 3 mm), while
     # an untrained policy's points land anywhere in the 1 m scene; the hovers (even keyframes)
     # need the right colour, which this preset mostly gets wrong.
     val = json.loads((base / "run" / "validation.json").read_text())["push_buttons"]

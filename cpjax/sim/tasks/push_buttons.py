@@ -1,9 +1,10 @@
 """push_buttons: "push the {c1} button[, then the {c2} button[, then the {c3} button]]" (RLBench).
 
 Three buttons of distinct colours stand at random places on the table. Variation v (0..49)
-fixes the three colours and how many to push, n = 1 + v % 3, in the order buttons 0, 1, 2;
+fixes the colours and how many to push, n = 1 + v % 3, in the order buttons 0, 1, 2;
 the 50 colour triples are drawn once from the 20-colour palette with a fixed seed, so every
-run agrees on what variation v means. A button is a spring-loaded cap on a slide joint; it
+run agrees on what variation v means, and the 3 - n buttons not to push take other colours at
+random each episode (as RLBench's). A button is a spring-loaded cap on a slide joint; it
 counts as pushed when the cap is pressed down by more than PRESS_THRESHOLD after a keyframe.
 Success: the n buttons were pushed in the instructed order.
 """
@@ -47,6 +48,20 @@ class Info(NamedTuple):
     progress: jax.Array  # int32, buttons pushed in order so far
 
 
+def button_colours(key: jax.Array, variation: jax.Array) -> jax.Array:
+    """Palette indices int32 (3,) of buttons 0, 1, 2: the variation's colours for the n it
+    names, and for the others two distinct palette colours not among those n, drawn from `key`
+    (RLBench's push_buttons colours its buttons not to push at random each episode: the scene's
+    colours then do not tell the variation, and so the order, without the instruction)."""
+    n = 1 + variation % 3
+    named = jnp.asarray(VARIATION_COLOURS)[variation]
+    palette = jnp.arange(len(base.PALETTE))
+    taken = jnp.any((palette[:, None] == named[None, :]) & (jnp.arange(N_BUTTONS)[None, :] < n), axis=1)
+    spare = jax.random.choice(key, palette, (N_BUTTONS - 1,), replace=False, p=jnp.where(taken, 0.0, 1.0) / jnp.sum(~taken))
+    # Button 0 is always named; buttons n..2 take spare[0], spare[1] in turn.
+    return jnp.where(jnp.arange(N_BUTTONS) < n, named, jnp.concatenate([spare[:1], spare])).astype(jnp.int32)
+
+
 class PushButtons(base.Task):
     name = "push_buttons"
     n_variations = 50
@@ -83,7 +98,7 @@ class PushButtons(base.Task):
         pos = jnp.concatenate([xy, jnp.full((N_BUTTONS, 1), scene.TABLE_Z + BASE_H)], -1)
         body_pos = jnp.asarray(world.mj_model.body_pos)
         rgba = jnp.asarray(world.mj_model.geom_rgba)
-        colours = jnp.asarray(base.COLOUR_RGBA)[jnp.asarray(VARIATION_COLOURS)[variation]]
+        colours = jnp.asarray(base.COLOUR_RGBA)[button_colours(jax.random.fold_in(key, 1), variation)]
         for i in range(N_BUTTONS):
             body_pos = body_pos.at[world.body(f"button{i}")].set(pos[i])
             rgba = rgba.at[world.geom(f"button{i}_cap_g")].set(colours[i])
