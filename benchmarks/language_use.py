@@ -26,13 +26,12 @@ MOVED_MM = 10.0
 
 
 def swapped_tokens(tokens: np.ndarray, keyframe: np.ndarray) -> np.ndarray:
-    """tokens [N, L] of one task's samples (whole demos in order, each starting at keyframe 0)
-    with each demo's rows replaced by the next demo's (cyclically) whose tokens differ. A
+    """tokens [N, L] of one task's samples (whole demos in order: validate.demo_bounds) with
+    each demo's rows replaced by the next demo's (cyclically) whose tokens differ. A
     ValueError if every demo has the same instruction."""
-    starts = np.flatnonzero(keyframe == 0)
-    if len(starts) == 0 or starts[0] != 0:
-        raise ValueError("samples must be whole demos in order, each starting at keyframe 0")
-    ends = np.append(starts[1:], len(keyframe))
+    from cpjax.train.validate import demo_bounds
+
+    starts, ends = demo_bounds(keyframe)
     demo_tok = tokens[starts]
     out = tokens.copy()
     for d, (lo, hi) in enumerate(zip(starts, ends)):

@@ -76,20 +76,25 @@ def rotation_error_deg(pred_quat: np.ndarray, true_quat: np.ndarray, symmetry: i
     return np.degrees(np.min(np.stack(errs), axis=0))
 
 
+def demo_bounds(keyframe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) int [D] of the demos in samples of one task given their keyframe
+    indices [N] (`data.load_samples` keeps whole demos in order, each starting at keyframe 0);
+    ValueError if the samples do not start with a demo's keyframe 0."""
+    starts = np.flatnonzero(keyframe == 0)
+    if len(keyframe) and (len(starts) == 0 or starts[0] != 0):
+        raise ValueError("samples must be whole demos in order, each starting at keyframe 0")
+    return starts, np.append(starts[1:], len(keyframe))
+
+
 def nearest_accepted(pred_point: np.ndarray, action: np.ndarray, keyframe: np.ndarray,
                      interchangeable=None) -> np.ndarray:
     """Index int [N]: for each sample the one of its demo's samples whose keypose is an
     accepted answer (`Task.interchangeable`; by default the sample itself) nearest to the
-    predicted point. Samples are one task's demos in order, each starting at keyframe 0."""
-    n = len(keyframe)
+    predicted point. Samples are one task's demos in order (`demo_bounds`)."""
+    out = np.arange(len(keyframe))
     if interchangeable is None:
-        return np.arange(n)
-    starts = np.flatnonzero(keyframe == 0)
-    if n and (len(starts) == 0 or starts[0] != 0):
-        raise ValueError("samples must be whole demos in order, each starting at keyframe 0")
-    ends = np.append(starts[1:], n)
-    out = np.arange(n)
-    for lo, hi in zip(starts, ends):
+        return out
+    for lo, hi in zip(*demo_bounds(keyframe)):
         for i in range(lo, hi):
             cand = lo + np.asarray(interchangeable(int(keyframe[i]), int(hi - lo)), int)
             out[i] = cand[np.argmin(np.linalg.norm(action[cand, :3] - pred_point[i], axis=-1))]
@@ -163,4 +168,4 @@ def markdown_table(val: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["markdown_table", "nearest_accepted", "predict", "rotation_error_deg", "summarise", "validate"]
+__all__ = ["demo_bounds", "markdown_table", "nearest_accepted", "predict", "rotation_error_deg", "summarise", "validate"]
