@@ -4,11 +4,12 @@ The evaluation sweep says whether episodes succeed; this says by how much each p
 misses, and where. Each held-out keyframe's observation (what the four cameras saw before the
 expert's move) goes through the policy, teacher-forced, and its keypose is compared with the
 expert's (where the task accepts several answers, as any of stack_blocks' unstacked target
-blocks for a grasp, with the nearest: `Task.interchangeable`): the distance of the final point and of stage 1's point (stage 2 sees only a cube of
-a quarter of the scene's side about it), the rotation error up to the task's yaw symmetry,
-and whether the gripper and collision flags agree. Read beside `benchmarks/keypose_noise.py`
-(how much translation error each task's expert tolerates), it tells whether a task fails on
-precision or on decisions (a wrong block, a wrong button, a missed keyframe).
+blocks for a grasp, with the nearest: `Task.interchangeable`): the distance of the final
+point and of stage 1's point (stage 2 sees only a cube of a quarter of the scene's side about
+it), the rotation error up to the task's yaw symmetry, and whether the gripper and collision
+flags agree. Read beside `benchmarks/keypose_noise.py` (how much translation error each
+task's expert tolerates), it tells whether a task fails on precision or on decisions (a wrong
+block, a wrong button, a missed keyframe).
 
 The pipeline (`python -m cpjax.train`) generates train.episodes + train.val_episodes demos a
 task, trains on the first train.episodes and validates on the rest: `validation.json`.
