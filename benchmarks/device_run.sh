@@ -15,7 +15,8 @@
 #     PIPELINE_NAME, default run: its folder and logs under $OUT). PIPELINE_VARIANTS: one run a
 #     word, its overrides comma-joined ("default" for none), into $OUT/NAME_vN, one after the other
 #     on the same machine (A/B comparisons; about 260 s a run once the first has compiled). Each
-#     run comes back as NAME.log (its stdout) and NAME.json (results, validation and metrics).
+#     run comes back as NAME.log (its stdout) and NAME.json (results, validation, language_use
+#     and metrics).
 #   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
@@ -58,6 +59,9 @@ for job in "$@"; do
                 n="${PIPELINE_NAME:-run}"; [ -z "${PIPELINE_VARIANTS:-}" ] || n="${n}_v$i"; echo "pipeline $n: $v"
                 timeout "${PIPELINE_TIMEOUT:-590}" python3 -m cpjax.train --config gpu_small --out "$OUT/$n" ${PIPELINE_ARGS:-} $sets \
                   2>/tmp/$n.err | tee "$OUT/$n.log"
+                # Whether the policy reads its instruction (benchmarks/language_use.py; about a minute).
+                data=$(tail -n 1 "$OUT/$n.log" | python3 -c "import json, sys; print(json.load(sys.stdin)['data'])" 2>/dev/null) &&
+                  timeout "${LANG_TIMEOUT:-120}" python3 benchmarks/language_use.py --ckpt "$OUT/$n" --data "$data" 2>&1 | grep -v -i warp | grep -v "^  keyframe"
                 # At most 8 files come back: a run's results, validation and metrics go into one $OUT/NAME.json.
                 python3 benchmarks/_pack_run.py "$OUT/$n" && rm -rf "$OUT/$n"; tail -c 2000 /tmp/$n.err
               done ;;
