@@ -149,7 +149,7 @@ def test_push_buttons_colours_only_the_named_buttons_by_variation():
         assert (cs[:, :n] == pb.VARIATION_COLOURS[v][:n]).all()
         assert all(len(set(row)) == 3 for row in cs.tolist())  # three distinct colours
         others = {tuple(row) for row in cs[:, n:].tolist()}
-        assert len(others) == 1 if n == 3 else len(others) > 8  # of 18 (n = 2) or 306 (n = 1) choices
+        assert (len(others) == 1) if n == 3 else (len(others) > 8)  # of 18 (n = 2) or 306 (n = 1) choices
 
 
 def test_pair_cap_keeps_the_touching_pairs():
