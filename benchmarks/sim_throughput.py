@@ -187,7 +187,7 @@ def main(argv=None):
     p.add_argument("--sections", default="physics,camera,demos,mujoco_c")
     p.add_argument("--physics-batches", default="1024,4096,8192")
     p.add_argument("--physics-tasks", default="stack_blocks",
-                   help="scenes to step (stack_blocks: 6 free boxes; slide_block_to_color_target: 1, as "
+                   help="scenes to step (stack_blocks: 8 free boxes; slide_block_to_color_target: 1, as "
                         "MuJoCo Playground's Panda pick-cube scene); NAME:all steps the task's world without "
                         "its Task.max_geom_pairs cap, every candidate pair collided")
     p.add_argument("--camera-batches", default="64,256,1024")

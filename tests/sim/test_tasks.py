@@ -155,7 +155,7 @@ def test_push_buttons_colours_only_the_named_buttons_by_variation():
 def test_pair_cap_keeps_the_touching_pairs():
     """stack_blocks collides only its 14 closest box-box pairs (Task.max_geom_pairs): fewer
     contact slots, and on a state where blocks touch (one stacked on another, a third pressed
-    to its side) the same penetrating contacts as the world that collides all 33 pairs."""
+    to its side) the same penetrating contacts as the world that collides all 52 pairs."""
     from mujoco import mjx
     from mujoco.mjx._src import collision_driver
 
@@ -164,11 +164,11 @@ def test_pair_cap_keeps_the_touching_pairs():
     task = TASKS["stack_blocks"]
     capped = task.world()
     full = task.world(capped=False)
-    assert collision_driver.make_condim(full.mj_model).shape[0] == 24 + 4 * 33  # 6 block-table + 33 box-box pairs
-    assert collision_driver.make_condim(capped.mj_model).shape[0] == 24 + 4 * task.max_geom_pairs
+    assert collision_driver.make_condim(full.mj_model).shape[0] == 32 + 4 * 52  # 8 block-table + 52 box-box pairs
+    assert collision_driver.make_condim(capped.mj_model).shape[0] == 32 + 4 * task.max_geom_pairs
     q = jnp.asarray(capped.home_qpos)
     z = scene.TABLE_Z + 0.025
-    for i, pos in enumerate([(0.2, 0.0, z), (0.2, 0.0, z + 0.0495), (0.2, 0.0499, z), (0.0, 0.3, z), (0.0, -0.3, z), (0.35, 0.3, z)]):
+    for i, pos in enumerate([(0.2, 0.0, z), (0.2, 0.0, z + 0.0495), (0.2, 0.0499, z), (0.0, 0.3, z), (0.0, -0.3, z), (0.35, 0.3, z), (0.35, -0.3, z), (0.45, 0.0, z)]):
         q = base_free_qpos(capped, q, f"block{i}", pos)
 
     def touching(world):

@@ -1,8 +1,8 @@
 """stack_blocks: "stack {n} {colour} blocks" on the green platform (RLBench; 60 variations).
 
 Variation v: n = 2 + v // 20 blocks to stack (2, 3 or 4), colour = PALETTE[v % 20].
-Scene: 4 blocks of the target colour, 2 distractor blocks of one other colour (RLBench has 4;
-2 keeps MJX's box-box contact pairs affordable), and a flat green platform. All placements are
+Scene: 4 blocks of the target colour, 4 distractor blocks of one other colour (as RLBench's),
+and a flat green platform. All placements are
 random grid cells of the workspace with random yaw. Success (as RLBench's proximity check over
 the platform): at least n target-colour blocks rest over the platform, which is only possible
 stacked.
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from cpjax.sim import scene
 from cpjax.sim.tasks import base
 
-N_TARGET, N_DISTRACT = 4, 2
+N_TARGET, N_DISTRACT = 4, 4
 HALF = 0.025  # block half size (5 cm cubes, as RLBench's)
 PLATFORM_HALF = 0.045
 LIFT = 0.12  # how high above the table blocks are carried
@@ -28,8 +28,8 @@ LIFT = 0.12  # how high above the table blocks are carried
 class Info(NamedTuple):
     n: jax.Array  # int32, blocks to stack
     platform: jax.Array  # (3,) platform centre on the table top
-    block_pos: jax.Array  # (6, 3) initial block centres
-    block_yaw: jax.Array  # (6,)
+    block_pos: jax.Array  # (8, 3) initial block centres
+    block_yaw: jax.Array  # (8,)
 
 
 class StackBlocks(base.Task):
@@ -39,9 +39,9 @@ class StackBlocks(base.Task):
     graspable = tuple(f"block{i}" for i in range(N_TARGET + N_DISTRACT))
     template = "stack {n} {colour} blocks"
     yaw_symmetry = 4  # square blocks: grasp yaws folded to [-45, 45) (base.grasp_yaw); place yaw 0
-    # 33 box-box pairs (blocks with blocks, hand and fingers), at most 8 of them with overlapping
+    # 52 box-box pairs (blocks with blocks, hand and fingers), at most 7 of them with overlapping
     # bounding spheres at once along 24 expert episodes (benchmarks/contact_pairs.py): collide
-    # the 14 closest, 80 contact slots instead of 156.
+    # the 14 closest, 88 contact slots instead of 240.
     max_geom_pairs = 14
 
     def objects_xml(self) -> str:
