@@ -5,13 +5,13 @@ once along the expert's episodes (the evidence for `Task.max_geom_pairs`).
                                        [--episodes 8] [--every 5] [--out pairs.json]
 
 MJX collides every candidate geom pair at every physics step, touching or not, and solves for
-every contact slot it allocates (four a box-box pair): the eight-block stack_blocks scene has 240
-slots against slide_block's 16 (its six-block version's 156 stepped about 12 times slower on the GPU). A pair can touch
-only while the bounding spheres of its two geoms overlap. For each task this runs the expert
-(one episode a variation step, CPU, the executor recording every `--every` substeps) and
-reports, per kind of pair (geom types), the pairs there are and the most whose bounding
-spheres overlap at one recorded substep; the contacts actually penetrating; and the contact
-slots with and without the task's cap. A cap above the overlap maximum drops no pair that can
+every contact slot it allocates (four a box-box pair): the eight-block stack_blocks scene has
+240 slots against slide_block's 16 (its six-block version's 156 stepped about 12 times slower on
+the GPU). A pair can touch only while the bounding spheres of its two geoms overlap. For each
+task this runs the expert (one episode a variation step, CPU, the executor recording every
+`--every` substeps) and reports, per kind of pair (geom types), the pairs there are and the most
+whose bounding spheres overlap at one recorded substep; the contacts actually penetrating; and
+the contact slots with and without the task's cap. A cap above the overlap maximum drops no pair that can
 touch in those episodes. Runs on the uncapped world, so it measures what the cap must cover.
 """
 

@@ -2,10 +2,9 @@
 
 Variation v: n = 2 + v // 20 blocks to stack (2, 3 or 4), colour = PALETTE[v % 20].
 Scene: 4 blocks of the target colour, 4 distractor blocks of one other colour (as RLBench's),
-and a flat green platform. All placements are
-random grid cells of the workspace with random yaw. Success (as RLBench's proximity check over
-the platform): at least n target-colour blocks rest over the platform, which is only possible
-stacked.
+and a flat green platform. All placements are random grid cells of the workspace with random
+yaw. Success (as RLBench's proximity check over the platform): at least n target-colour blocks
+rest over the platform, which is only possible stacked.
 """
 
 from __future__ import annotations
