@@ -1,25 +1,40 @@
-"""Atomic checkpoints of a TrainState: every leaf bit for bit, the step, the key, the config.
+"""Crash-safe, verified checkpoints of a TrainState: every leaf bit for bit, the step, the key, the config.
 
-A checkpoint is a directory holding `state.npz` (leaf i of the flattened state as `leaf_i`)
-and `meta.json` (schema, step, config, leaf shapes and dtypes). It is written into a temporary
-sibling and renamed into place, so a crash mid-write leaves the previous checkpoint intact.
+A checkpoint is a directory (format in docs/checkpoints.md) holding
+- `state-<step>-<random>.npz`: every leaf of the state stored under its tree path
+  (`params.stage1.patch.w`, `opt_state.mu.text.embed`, `step`), so leaves are found by name,
+  never by position;
+- `meta.json`: schema, step, config, vocabulary, the name of the state file, and for every
+  key its shape, dtype and sha256.
+
+`save` writes a new state file in full, then atomically replaces meta.json to name it, then
+removes files meta.json no longer names: at every instant meta.json names a complete state
+file, so a crash leaves the previous checkpoint or the new one, never none. `restore` checks
+the config, the key set, and every key's shape, dtype and checksum. Impure (file I/O).
 """
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 import json
+import math
 import os
-import shutil
-import tempfile
+import re
+import secrets
+import zipfile
+import zlib
 from pathlib import Path
+from typing import Callable
 
 import jax
 import numpy as np
 
-from cpjax.nets import text
+from cpjax import config as cfgmod
+from cpjax import io
+from cpjax.errors import BadInput
 
-SCHEMA = 1
+SCHEMA = 2  # 2: arrays keyed by tree path, with checksums; 1: `state.npz` of `leaf_i` in flatten order
+META = "meta.json"
 # Fields that may differ between a checkpoint and the run that resumes it (net.remat,
 # net.remat_blocks and net.remat_policy change only what the backward pass stores, net.attention and
 # net.scan_blocks only how the same function is computed; none the parameters).
@@ -30,72 +45,190 @@ RESUMABLE_DIFFERENCES = ("train.log_every", "train.ckpt_every", "train.steps", "
 # as None, which matches no config).
 ADDED_FIELDS = {"train.fold_yaw": False, "net.hand_pose": False}
 
+# Tests set this to a function called with each step's name ("state", "meta", "rename",
+# "clean") once that step is on disk, e.g. to kill the writer there.
+_after_step: Callable[[str], None] | None = None
 
-class CheckpointError(ValueError):
+_STATE_FILE = re.compile(r"state-[A-Za-z0-9_-]+\.npz")
+_KEY_PART = re.compile(r"[A-Za-z0-9_-]+")
+# What a damaged npz raises while being read: a truncated or zero-byte file, a bad zip
+# directory or CRC, a bad .npy header, a member missing.
+_READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+class CheckpointError(BadInput):
     """A checkpoint that is missing, corrupt, or was made with another config."""
 
 
-def _flat_config(cfg) -> dict:
-    out = {}
-
-    def walk(prefix, obj):
-        for f in dataclasses.fields(obj):
-            v = getattr(obj, f.name)
-            if dataclasses.is_dataclass(v):
-                walk(f"{prefix}{f.name}.", v)
-            else:
-                out[f"{prefix}{f.name}"] = v
-
-    walk("", cfg)
-    return out
+def _json_value(v):
+    # meta.json is strict JSON, which has no inf or nan: such a config value (train.clip_norm=inf
+    # is a fair way to say "no clipping") is written as the string float() reads back, rather
+    # than refused, which would lose a run at its first checkpoint.
+    return str(v) if isinstance(v, float) and not math.isfinite(v) else v
 
 
-def save(path: str | os.PathLike, state, cfg) -> Path:
-    """Write `state` (any pytree of arrays) with `cfg`; replaces an older checkpoint at path."""
+def _json_config(cfg) -> dict:
+    """The flat config as meta.json holds it (tuples as lists, non-finite floats as strings)."""
+    return json.loads(json.dumps({k: _json_value(v) for k, v in cfgmod.flatten(cfg).items()}, allow_nan=False))
+
+
+def _key(path) -> str:
+    """A leaf's tree path as a dotted name: `params.stage1.patch.w`, `opt_state.mu.text.embed`."""
+    parts = []
+    for p in path:
+        part = str(getattr(p, "name", getattr(p, "key", getattr(p, "idx", p))))
+        if not _KEY_PART.fullmatch(part):
+            # Names become zip member names and are joined with "."; one that holds a "." or a
+            # "/" could make two leaves share a key, or escape into a folder.
+            raise CheckpointError(f"cannot checkpoint the leaf at {jax.tree_util.keystr(path)}: "
+                                  f"{part!r} is not a name of letters, digits, '_' and '-'")
+        parts.append(part)
+    return ".".join(parts) or "root"
+
+
+def _named_leaves(tree) -> tuple[list[str], list, object]:
+    """(keys, leaves, treedef) of a pytree, in its flatten order."""
+    with_path, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    return [_key(p) for p, _ in with_path], [x for _, x in with_path], treedef
+
+
+def _sha256(x: np.ndarray) -> str:
+    # sha256 of the C-order bytes; about 1.4 GB/s on a CPU with SHA instructions (0.2 s for a
+    # 300 MB state, see docs/checkpoints.md), so no faster, weaker hash is needed.
+    return hashlib.sha256(np.ascontiguousarray(x).reshape(-1).view(np.uint8)).hexdigest()
+
+
+def _record(x: np.ndarray) -> dict:
+    return {"shape": list(x.shape), "dtype": str(x.dtype), "sha256": _sha256(x)}
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _step(name: str) -> None:
+    if _after_step is not None:
+        _after_step(name)
+
+
+def save(path: str | os.PathLike, state, cfg, *, vocab=()) -> Path:
+    """Write `state` (a pytree of arrays with a `.step`) made with `cfg` and tokenized with
+    `vocab` as the checkpoint directory `path`, replacing one there; returns the path.
+
+    Crash-safe: at every instant `path` holds the previous checkpoint or the new one, complete.
+    Files left by a writer killed earlier are removed.
+    """
     path = Path(os.path.abspath(os.fspath(path)))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    leaves = [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state))]
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    if path.exists() and not path.is_dir():
+        raise CheckpointError(f"{path}: not a checkpoint directory (a file is there)")
+    keys, leaves, _ = _named_leaves(jax.device_get(state))
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise CheckpointError(f"cannot checkpoint this state: two leaves are named {dup}")
+    arrays = {k: np.asarray(x) for k, x in zip(keys, leaves)}
+    step = int(np.asarray(state.step))
+    fresh = not path.exists()
+    # A first checkpoint is built in a hidden sibling and renamed into place, so `path` exists
+    # only once it is complete (the training loop reads an existing path as a run to resume).
+    where = io.temp_dir_beside(path) if fresh else path
+    name, named = f"state-{step:08d}-{secrets.token_hex(4)}.npz", False
     try:
-        with open(tmp / "state.npz", "wb") as f:
-            np.savez(f, **{f"leaf_{i}": x for i, x in enumerate(leaves)})
-        meta = {"schema": SCHEMA, "step": int(np.asarray(state.step)), "config": _flat_config(cfg),
-                "vocab": list(text.task_vocabulary()), "leaves": [[list(x.shape), str(x.dtype)] for x in leaves]}
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
-        old = None
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.rename(path, old)
-        os.rename(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with open(where / name, "xb") as f:
+            _write_npz(f, arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        io.fsync_dir(where)
+        _step("state")
+        meta = {"schema": SCHEMA, "step": step, "config": _json_config(cfg), "vocab": [str(w) for w in vocab],
+                "state": name, "arrays": {k: _record(x) for k, x in arrays.items()}}
+        io.write_text(where / META, json.dumps(meta, indent=1, sort_keys=True, allow_nan=False))
+        named = True
+        _step("meta")
+        if fresh:
+            os.rename(where, path)
+            io.fsync_dir(path.parent)
+            _step("rename")
+    except BaseException:  # e.g. a full disk: leave what was there as it was
+        if fresh:
+            io.remove(where)
+        elif not named:
+            io.remove(where / name)
         raise
+    _clean(path, name)
+    _step("clean")
     return path
 
 
+def _write_npz(f, arrays: dict) -> None:
+    # What np.savez does, but without its keyword arguments, which a leaf named `file` or
+    # `allow_pickle` would collide with.
+    with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for k, x in arrays.items():
+            with zf.open(f"{k}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, x, allow_pickle=False)
+
+
+def _clean(path: Path, keep: str) -> None:
+    """Remove what this checkpoint no longer names: older state files (and schema 1's
+    `state.npz`), meta.json temporaries, and hidden siblings of killed first saves or of the
+    schema 1 writer's rename."""
+    for f in path.iterdir():
+        if (f.name.startswith("state") and f.suffix == ".npz" and f.name != keep) or f.name.startswith(".meta.tmp-"):
+            io.remove(f)
+    for f in path.parent.iterdir():
+        if f.name.startswith((f".{path.name}.tmp-", f".{path.name}.old-")):
+            io.remove(f)
+
+
 def read_meta(path: str | os.PathLike) -> dict:
-    """meta.json of a checkpoint; CheckpointError naming the file if absent or unreadable."""
-    f = Path(path) / "meta.json"
+    """meta.json of a checkpoint (schema 1 or 2), config fields added since filled from
+    ADDED_FIELDS; CheckpointError naming the file if absent, unreadable or malformed."""
+    f = Path(path) / META
     try:
         meta = json.loads(f.read_text())
     except FileNotFoundError:
         raise CheckpointError(f"{path}: not a checkpoint (no meta.json)") from None
     except (OSError, ValueError) as e:
-        raise CheckpointError(f"{f}: unreadable checkpoint metadata ({e})") from None
-    if meta.get("schema") != SCHEMA:
-        raise CheckpointError(f"{f}: checkpoint schema {meta.get('schema')!r}, this code reads {SCHEMA}")
+        raise CheckpointError(f"{f}: unreadable checkpoint metadata ({_one_line(e)})") from None
+    if not isinstance(meta, dict) or meta.get("schema") not in (1, SCHEMA):
+        schema = meta.get("schema") if isinstance(meta, dict) else None
+        raise CheckpointError(f"{f}: checkpoint schema {schema!r}, this code reads 1 and {SCHEMA}")
     if not isinstance(meta.get("config"), dict):
         raise CheckpointError(f"{f}: checkpoint metadata without a config")
-    meta["config"] = {**ADDED_FIELDS, **meta["config"]}
+    if meta["schema"] == SCHEMA:
+        arrays = meta.get("arrays")
+        if not (isinstance(meta.get("state"), str) and _STATE_FILE.fullmatch(meta["state"]) and isinstance(arrays, dict)
+                and all(isinstance(r, dict) and isinstance(r.get("shape"), list) and isinstance(r.get("dtype"), str)
+                        and isinstance(r.get("sha256"), str) for r in arrays.values())):
+            raise CheckpointError(f"{f}: malformed checkpoint metadata (state file name or array records)")
+    # A schema 1 meta.json may hold Infinity or NaN; read them as save writes them today.
+    meta["config"] = {**ADDED_FIELDS, **{k: _json_value(v) for k, v in meta["config"].items()}}
     return meta
+
+
+def read_vocab(path: str | os.PathLike) -> tuple[str, ...]:
+    """The instruction vocabulary the checkpoint was trained with (empty if it stores none);
+    tokenize with it, not with today's task list."""
+    vocab = read_meta(path).get("vocab", [])
+    if not (isinstance(vocab, list) and all(isinstance(w, str) for w in vocab)):
+        raise CheckpointError(f"{Path(path) / META}: malformed checkpoint vocabulary")
+    return tuple(vocab)
+
+
+def config_of(path: str | os.PathLike):
+    """The Config a checkpoint was trained with: its preset with every stored field as an
+    override; CheckpointError naming the checkpoint if a field no longer parses."""
+    try:
+        return cfgmod.from_flat(read_meta(path)["config"])
+    except cfgmod.ConfigError as e:
+        raise CheckpointError(f"{path}: {e}") from None
 
 
 def check_config(meta: dict, cfg, path, allowed: tuple[str, ...] = RESUMABLE_DIFFERENCES, only: str = "") -> None:
     """CheckpointError naming the first config field (under `only`, e.g. "net.") that differs
     between the checkpoint and `cfg`, other than the `allowed` prefixes."""
-    have, want = meta["config"], json.loads(json.dumps(_flat_config(cfg)))
+    have, want = meta["config"], _json_config(cfg)
     for k in sorted(set(have) | set(want)):
         if not k.startswith(only) or any(k.startswith(a) for a in allowed):
             continue
@@ -105,25 +238,73 @@ def check_config(meta: dict, cfg, path, allowed: tuple[str, ...] = RESUMABLE_DIF
 
 
 def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUMABLE_DIFFERENCES, only: str = ""):
-    """The checkpoint's state, with `like`'s tree structure (a freshly initialised state).
+    """The checkpoint's state (NumPy leaves) with `like`'s tree structure (e.g. a freshly
+    initialised state), each leaf found by its tree path, so a reordered tree restores right.
 
-    Checks the config (see `check_config`) and every leaf's shape and dtype against `like`.
+    Checks the config (see `check_config`), that the checkpoint holds exactly `like`'s keys,
+    and every key's shape and dtype against `like` and its content against the sha256 in
+    meta.json; a mismatch is a one-line CheckpointError naming the first bad key. A schema 1
+    checkpoint is read in flatten order, shapes and dtypes checked.
     """
-    meta = read_meta(path)
-    check_config(meta, cfg, path, allowed, only)
-    vocab, now = meta.get("vocab", []), list(text.task_vocabulary())
-    if now[: len(vocab)] != vocab:
-        raise CheckpointError(f"{path}: its instruction vocabulary is not a prefix of this code's task vocabulary "
-                              "(tasks were removed or reordered since it was trained)")
-    ref, treedef = jax.tree.flatten(like)
+    keys, ref, treedef = _named_leaves(like)
+    # A writer may replace the checkpoint between our reading meta.json and opening the state
+    # file it names (and remove that file): read meta.json again and retry.
+    for attempt in range(3):
+        meta = read_meta(path)
+        check_config(meta, cfg, path, allowed, only)
+        if meta["schema"] == 1:
+            return jax.tree.unflatten(treedef, _read_schema1(Path(path), ref))
+        f = Path(path) / meta["state"]
+        try:
+            z = np.load(f, allow_pickle=False)
+        except FileNotFoundError:
+            if attempt < 2 and read_meta(path).get("state") != meta["state"]:
+                continue
+            raise CheckpointError(f"{f}: missing (meta.json names it as the checkpoint's state)") from None
+        except _READ_ERRORS as e:
+            raise CheckpointError(f"{f}: unreadable checkpoint state ({_one_line(e)})") from None
+        with z:
+            return jax.tree.unflatten(treedef, _read_arrays(f, z, meta["arrays"], keys, ref))
+
+
+def _read_arrays(f: Path, z, records: dict, keys: list[str], ref: list) -> list[np.ndarray]:
+    """The arrays of `keys` from the open npz `z`, each checked against its record and `ref`."""
+    for k in keys:
+        if k not in records:
+            raise CheckpointError(f"{f.parent}: checkpoint has no array {k}, which this model has")
+    known = set(keys)
+    for k in records:
+        if k not in known:
+            raise CheckpointError(f"{f.parent}: checkpoint has an array {k}, which this model lacks")
+    out = []
+    for k, r in zip(keys, ref):
+        rec, want = records[k], (list(np.shape(r)), str(np.dtype(r.dtype)))
+        if (rec["shape"], rec["dtype"]) != want:
+            raise CheckpointError(f"{f.parent}: array {k} is {rec['dtype']}{rec['shape']}, this model wants {want[1]}{want[0]}")
+        try:
+            a = z[k]
+        except _READ_ERRORS as e:
+            raise CheckpointError(f"{f}: array {k} unreadable ({_one_line(e)})") from None
+        if a.dtype.kind == "V" and a.dtype.itemsize == np.dtype(r.dtype).itemsize:
+            a = a.view(r.dtype)  # NumPy stores ml_dtypes' bfloat16 and kin as raw bytes
+        if [list(a.shape), str(a.dtype)] != list(want) or _sha256(a) != rec["sha256"]:
+            raise CheckpointError(f"{f}: array {k} does not match its sha256 in meta.json (corrupt or swapped)")
+        out.append(a)
+    return out
+
+
+def _read_schema1(path: Path, ref: list) -> list[np.ndarray]:
+    """A schema 1 checkpoint's `leaf_i` arrays, in `like`'s flatten order (schema 1 stored no
+    names, so a reordered tree cannot be detected: the shapes are all that is checked)."""
+    f = path / "state.npz"
     try:
-        with np.load(Path(path) / "state.npz") as z:
+        with np.load(f, allow_pickle=False) as z:
             leaves = [z[f"leaf_{i}"] for i in range(len(z.files))]
-    except (OSError, ValueError, KeyError) as e:
-        raise CheckpointError(f"{Path(path) / 'state.npz'}: unreadable checkpoint state ({e})") from None
+    except _READ_ERRORS as e:
+        raise CheckpointError(f"{f}: unreadable checkpoint state ({_one_line(e)})") from None
     if len(leaves) != len(ref):
         raise CheckpointError(f"{path}: checkpoint has {len(leaves)} arrays, this model has {len(ref)}")
     for i, (a, r) in enumerate(zip(leaves, ref)):
         if a.shape != tuple(r.shape) or a.dtype != r.dtype:
             raise CheckpointError(f"{path}: array {i} is {a.dtype}{list(a.shape)}, this model wants {r.dtype}{list(r.shape)}")
-    return jax.tree.unflatten(treedef, leaves)
+    return leaves
