@@ -9,27 +9,16 @@ from __future__ import annotations
 
 import dataclasses
 
+from cpjax.errors import BadInput
 from cpjax.nets import layers
 from cpjax.nets.mvt import NetConfig
-from cpjax.sim.control import ControlConfig
-from cpjax.sim.scene import SceneConfig
+from cpjax.sim.config import SimConfig
 
 CORE_TASKS = "push_buttons,slide_block_to_color_target,stack_blocks"
 
 
-class ConfigError(ValueError):
+class ConfigError(BadInput):
     """A preset, field or value that does not exist or does not parse."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SimConfig:
-    """Demo generation: scene physics and cameras, executor timing, batching."""
-
-    scene: SceneConfig = SceneConfig()
-    control: ControlConfig = ControlConfig(record_every=25)
-    batch: int = 4  # episodes simulated together (vmapped on accelerators)
-    shadows: bool = False
-    record_wrist: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,3 +178,26 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
         if rec and getattr(sim.control, phase) % rec:
             raise ConfigError(f"malformed value for 'sim.control.record_every': {rec} must divide {phase}={getattr(sim.control, phase)}")
     return cfg
+
+
+def flatten(cfg) -> dict:
+    """{"section.field": value} of every leaf field of a config (what checkpoints store)."""
+    out = {}
+
+    def walk(prefix, obj):
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v):
+                walk(f"{prefix}{f.name}.", v)
+            else:
+                out[f"{prefix}{f.name}"] = v
+
+    walk("", cfg)
+    return out
+
+
+def from_flat(flat: dict) -> Config:
+    """The Config of `flatten`'s dict: its preset ("name") with every other field as an
+    override. ConfigError naming the first field or value this code does not know."""
+    sets = [f"{k}={v}" for k, v in flat.items() if k != "name"]
+    return apply_overrides(preset(str(flat.get("name", ""))), sets)

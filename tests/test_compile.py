@@ -97,8 +97,8 @@ def test_evaluation_precompiled_from_shapes_is_the_program_evaluate_runs(monkeyp
     tasks = ("push_buttons",)
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
     shapes = jax.eval_shape(lambda k: policy.init_policy(k, cfg.net), jax.random.PRNGKey(0))
-    ahead, _ = evaluate._sweeps(shapes, cfg, tasks, 2, 1, 0, False, None)
-    real, _ = evaluate._sweeps(params, cfg, tasks, 2, 1, 0, False, None)
+    ahead, _ = evaluate._sweeps(shapes, cfg, tasks, 2, 1, 0, False, None, ())
+    real, _ = evaluate._sweeps(params, cfg, tasks, 2, 1, 0, False, None, ())
     assert [k for k, _, _ in ahead] == [k for k, _, _ in real]
     # When the programs would not all be held at once (more than six tasks on the CPU),
     # precompile leaves them to evaluate's groups and compiles nothing.

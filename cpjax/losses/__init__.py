@@ -6,11 +6,11 @@ from cpjax.losses.action import (
     ActionTargets,
     action_loss,
     class_cross_entropy,
-    gaussian_heatmap,
     soft_cross_entropy,
 )
 from cpjax.losses.saliency import normalize_maps, saliency_kl
 from cpjax.losses.smoothap import APResult, cgc_loss, smooth_ap
+from cpjax.render.heatmap import gaussian_heatmap  # the translation targets these losses take
 
 __all__ = [
     "NUM_ROT_BINS",

@@ -27,30 +27,10 @@ class ActionLogits(NamedTuple):
 class ActionTargets(NamedTuple):
     """The expert's action in the same discrete form."""
 
-    heatmap: jax.Array  # [..., V, H, W] non-negative maps (e.g. `gaussian_heatmap`), any scale
+    heatmap: jax.Array  # [..., V, H, W] non-negative maps (e.g. `render.heatmap.gaussian_heatmap`), any scale
     rot: jax.Array  # [..., 3] int bin index in [0, R) for x, y, z
     gripper: jax.Array  # [...] int, 1 = open
     collision: jax.Array  # [...] int, 1 = ignore collisions
-
-
-def gaussian_heatmap(
-    uv: jax.Array, height: int, width: int, sigma: float = 1.5, cutoff: float = 3.0
-) -> jax.Array:
-    """Per-view translation targets: a Gaussian at each projected point, normalised to sum 1.
-
-    uv: (..., 2) pixel coordinates (u = column, v = row; pixel centres at integers).
-    sigma: in pixels (1.5 in RVT-2); values beyond `cutoff` sigmas are zeroed so far pixels
-    carry no target mass. Returns (..., H, W) float32; all zeros when the point lies more than
-    `cutoff` sigmas outside the image (such a view then adds nothing to the loss).
-    """
-    cols = jnp.arange(width, dtype=jnp.float32)
-    rows = jnp.arange(height, dtype=jnp.float32)
-    du = cols - uv[..., 0, None]  # [..., W]
-    dv = rows - uv[..., 1, None]  # [..., H]
-    d2 = dv[..., :, None] ** 2 + du[..., None, :] ** 2  # [..., H, W]
-    hm = jnp.where(d2 <= (cutoff * sigma) ** 2, jnp.exp(-d2 / (2.0 * sigma**2)), 0.0)
-    total = jnp.sum(hm, axis=(-2, -1), keepdims=True)
-    return hm / jnp.where(total > 0, total, 1.0)
 
 
 def soft_cross_entropy(logits: jax.Array, target: jax.Array) -> jax.Array:

@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 
 from cpjax.nets import layers
+from cpjax.schema import GRIPPER_STATE, PROPRIO as SCHEMA_PROPRIO
 
 VIEW_CHANNELS = 10  # xyz (3), rgb (3), depth (1), pixel location (3)
-PROPRIO = 4  # gripper open, two finger widths, keyframe index (RVT-2's)
+PROPRIO = GRIPPER_STATE.stop  # gripper open, two finger widths, keyframe index (RVT-2's)
 HAND_FEATURES = 9  # with NetConfig.hand_pose: the hand's cube-frame position (3), sin and cos of its Euler angles (6)
 MAX_KEYFRAMES = 25  # episodes have at most 25 keyframe steps
 # The keyframe index gets a learnt embedding rather than a scaled scalar: it is the only cue
@@ -164,8 +165,10 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
     with jax.named_scope("patchify"):
         stem = jax.checkpoint(_stem, static_argnums=(2,)) if cfg.remat else _stem
         x = stem(p, views.reshape(b * v, s, s, ch).astype(dt), cfg.patch).reshape(b, v, g * g, -1)
-        k = jnp.clip(jnp.round(proprio[:, 3]).astype(jnp.int32), 0, MAX_KEYFRAMES - 1)
-        state = jnp.concatenate([proprio[:, :3], proprio[:, PROPRIO:]], axis=-1)  # all but the index
+        # The input's first PROPRIO entries are schema.PROPRIO's gripper, fingers and keyframe.
+        at = SCHEMA_PROPRIO["keyframe"]
+        k = jnp.clip(jnp.round(proprio[:, at.start]).astype(jnp.int32), 0, MAX_KEYFRAMES - 1)
+        state = jnp.concatenate([proprio[:, :at.start], proprio[:, at.stop:]], axis=-1)  # all but the index
         pr = layers.linear(p.proprio, state.astype(dt)) + p.step_embed[k]  # [B, C]
         pr = jnp.broadcast_to(pr[:, None, None], x.shape)
         x = layers.linear(p.to_width, jnp.concatenate([x, pr], axis=-1)) + p.pos[:v]  # [B, V, N, D]

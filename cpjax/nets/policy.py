@@ -1,7 +1,8 @@
 """The static-view policy (RVT-2, the paper's variant A): two MVT stages, the instruction
 encoder and the action heads, joined to the point-cloud renderer.
 
-    observation -> fused cloud (cube frame) -> 3 orthographic views -> stage 1 -> heatmaps
+    views (cpjax.train.inputs.views: fused cloud in the cube frame, 3 orthographic views)
+      -> stage 1 -> heatmaps
       -> 3D point p1 -> 3 views zoomed x4 about p1 -> stage 2 -> heatmaps -> point p2
       -> features pooled at p2 -> rotation (x, y | x, z | x, y), gripper, collision
 
@@ -25,6 +26,7 @@ from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
 from cpjax.render import views as viewlib
+from cpjax.schema import GRIPPER_STATE, Action, pack_action, proprio_parts
 
 N_VIEWS = 3
 
@@ -59,13 +61,23 @@ def decay_mask(params: PolicyParams):
 # --- views ------------------------------------------------------------------------------------
 
 
+class Views(NamedTuple):
+    """Stage 1's input: the observation's fused cloud in the cube frame (stage 2 re-renders it
+    zoomed) and the orthographic views of it (`cpjax.train.inputs.views` builds both, for
+    training and inference alike). Leading axes: none for one sample, [B] for a batch."""
+
+    cloud: cl.Cloud  # xyz [..., N, 3] cube units, rgb [..., N, 3], valid [..., N]
+    images: jax.Array  # [..., 3, S, S, 10]
+
+
 def stage1_views(cloud: cl.Cloud, cfg: NetConfig) -> jax.Array:
     """Stage 1's input [3, S, S, 10] of one cube-frame cloud."""
     return viewlib.static_views(cloud.xyz, cloud.rgb, cloud.valid, cfg.image_size).images
 
 
 def stage2_views(cloud: cl.Cloud, centre: jax.Array, cfg: NetConfig):
-    """(stage 2's cameras, its input [3, S, S, 10]): the static views zoomed about `centre`."""
+    """(stage 2's cameras, its input [3, S, S, 10]): the static views zoomed about `centre`
+    (cube units) of one cube-frame cloud."""
     cams, v = viewlib.zoomed_views(camlib.static_cameras(cfg.image_size), cloud.xyz, cloud.rgb, cloud.valid,
                                    centre, cfg.zoom)
     return cams, v.images
@@ -75,17 +87,16 @@ def stage2_views(cloud: cl.Cloud, centre: jax.Array, cfg: NetConfig):
 
 
 def proprio_input(proprio: jax.Array, cfg: NetConfig) -> jax.Array:
-    """The stages' proprioception [B, cfg.proprio_size] from an observation's [B, 11]
-    (`rollout.PROPRIO_LAYOUT`): gripper open, finger widths and keyframe index; with
-    cfg.hand_pose also the hand's position in cube units and the sine and cosine of its
-    extrinsic xyz Euler angles (those of the rotation bins, so that keeping the current
+    """The stages' proprioception [B, cfg.proprio_size] from an observation's
+    [B, schema.PROPRIO_SIZE] (`schema.PROPRIO`): gripper open, finger widths and keyframe
+    index; with cfg.hand_pose also the hand's position in cube units and the sine and cosine
+    of its extrinsic xyz Euler angles (those of the rotation bins, so that keeping the current
     orientation is a short step for the heads). Without hand_pose a [B, 4] input will do."""
     if not cfg.hand_pose:
-        return proprio[:, :mvt.PROPRIO]
-    if proprio.shape[-1] < 11:
-        raise ValueError(f"hand_pose needs proprio [B, 11] with the hand's pose, got {proprio.shape}")
-    euler = geo.quat_to_euler_xyz(geo.normalize(proprio[:, 7:11]))
-    return jnp.concatenate([proprio[:, :mvt.PROPRIO], cl.normalise(proprio[:, 4:7]), jnp.sin(euler), jnp.cos(euler)], -1)
+        return proprio[:, GRIPPER_STATE]
+    parts = proprio_parts(proprio)
+    euler = geo.quat_to_euler_xyz(geo.normalize(parts.hand_quat))
+    return jnp.concatenate([proprio[:, GRIPPER_STATE], cl.normalise(parts.hand_pos), jnp.sin(euler), jnp.cos(euler)], -1)
 
 
 def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetConfig) -> jax.Array:
@@ -123,26 +134,21 @@ def _point(cams, heat):
 
 
 class Inference(NamedTuple):
-    action: jax.Array  # [B, 9]: world translation, quaternion (w, x, y, z), gripper open, ignore collision
+    action: jax.Array  # [B, ACTION_SIZE]: `schema.ACTION` (world translation, quaternion, gripper, collision)
     point1: jax.Array  # [B, 3]: stage 1's point, world metres (stage 2 zooms in about it)
 
 
-def act(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> jax.Array:
-    """Keypose actions [B, 9] (world translation, quaternion wxyz, gripper open, ignore
-    collision) for a batch of observations (images [B, 4, H, W, ...])."""
-    return infer(params, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg).action
-
-
-def infer(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, tokens, mask, cfg: NetConfig) -> Inference:
-    """`act` with stage 1's point beside the action (for diagnostics: cpjax.train.validate)."""
+def infer(params: PolicyParams, views: Views, proprio: jax.Array, tokens: jax.Array, mask: jax.Array,
+          cfg: NetConfig) -> Inference:
+    """Keypose actions of a batch of observations' views (`Views` with a leading [B]; proprio
+    [B, PROPRIO_SIZE]), with stage 1's point beside them (diagnostics: cpjax.train.validate).
+    Stage 2 re-renders each cloud zoomed about stage 1's point."""
     cams1 = camlib.static_cameras(cfg.image_size)
     proprio = proprio_input(proprio, cfg)
-    clouds = jax.vmap(lambda *o: cl.to_cube(cl.fuse(*o)))(rgb, depth, intrinsics, cam2world)
-    views1 = jax.vmap(lambda c: stage1_views(c, cfg))(clouds)
     lang = encode(params, tokens, mask, cfg)
-    o1 = mvt.mvt(params.stage1, views1, proprio, lang, mask, cfg)
+    o1 = mvt.mvt(params.stage1, views.images, proprio, lang, mask, cfg)
     p1 = jax.vmap(lambda h: _point(cams1, h))(o1.heatmap)  # [B, 3] cube
-    cams2, views2 = jax.vmap(lambda c, p: stage2_views(c, p, cfg))(clouds, p1)
+    cams2, views2 = jax.vmap(lambda c, p: stage2_views(c, p, cfg))(views.cloud, p1)
     o2 = mvt.mvt(params.stage2, views2, proprio, lang, mask, cfg)
     p2 = jax.vmap(_point)(cams2, o2.heatmap)
     uv2 = jax.vmap(hmlib.project_point)(cams2, p2)[0]  # [B, 3, 2]
@@ -151,9 +157,9 @@ def infer(params: PolicyParams, rgb, depth, intrinsics, cam2world, proprio, toke
     quat = geo.euler_bins_to_quat(bins, cfg.rot_bins)
     grip = jnp.argmax(h.gripper, -1).astype(jnp.float32)
     coll = jnp.argmax(h.collision, -1).astype(jnp.float32)
-    return Inference(jnp.concatenate([cl.denormalise(p2), quat, grip[:, None], coll[:, None]], -1),
-                     cl.denormalise(p1))
+    action = pack_action(Action(cl.denormalise(p2), quat, grip[:, None], coll[:, None]))
+    return Inference(action, cl.denormalise(p1))
 
 
-__all__ = ["Inference", "PolicyParams", "TrainOut", "act", "decay_mask", "encode", "forward_train", "infer",
-           "init_policy", "num_params", "stage1_views", "stage2_views"]
+__all__ = ["Inference", "PolicyParams", "TrainOut", "Views", "decay_mask", "encode", "forward_train", "infer",
+           "init_policy", "num_params", "proprio_input", "stage1_views", "stage2_views"]

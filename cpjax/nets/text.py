@@ -1,19 +1,16 @@
-"""The instruction encoder: a word tokenizer over the task vocabulary and a small transformer.
+"""The instruction encoder: a word tokenizer over a given vocabulary and a small transformer.
 
 RVT-2 feeds CLIP's token features (77 x 512); CLIP's weights cannot be downloaded here, so the
 instruction is tokenised into words and encoded by a transformer trained with the policy.
 
-The vocabulary is every word of every registered task's instructions (all variations), in
-order of first appearance with the tasks in registration order: registering a task only
-appends words, so the ids a checkpoint learnt stay valid (checkpoints store the vocabulary
-they were trained with and `cpjax.train.checkpoint` checks it). Id 0 is padding, 1 an
-unknown word.
+The vocabulary is a word list passed in (`cpjax.sim.tasks.vocabulary()`: every registered
+task's words, registration order); a checkpoint stores the one it was trained with and is
+evaluated with it, so the ids it learnt stay its own whatever tasks are added later. Id 0 is
+padding, 1 an unknown word.
 """
 
 from __future__ import annotations
 
-import functools
-import re
 from typing import NamedTuple
 
 import jax
@@ -21,37 +18,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpjax.nets import layers
+from cpjax.schema import words
 
 PAD, UNKNOWN = 0, 1
 
 
-def words(text: str) -> list[str]:
-    """Lower-cased words and numbers of an instruction ("push the red button, then ...")."""
-    return re.findall(r"[a-z0-9]+", text.lower())
-
-
-@functools.lru_cache(maxsize=1)
-def task_vocabulary() -> tuple[str, ...]:
-    """The words of every registered task's instructions, first appearance first."""
-    from cpjax.sim.tasks import TASKS
-
-    seen: dict[str, None] = {}
-    for task in TASKS.values():
-        for v in range(task.n_variations):
-            for w in words(task.instruction(v)):
-                seen.setdefault(w, None)
-    return tuple(seen)
-
-
-def tokenize(texts: list[str], length: int, vocab_size: int,
-             vocab: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def tokenize(texts: list[str], length: int, vocab_size: int, vocab: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Token ids int32 [N, length] and a validity mask bool [N, length].
 
-    vocab: the word list (default `task_vocabulary()`); word i gets id i + 2, a word not in it
+    vocab: the word list; word i gets id i + 2, a word not in it
     UNKNOWN. ValueError if the vocabulary does not fit `vocab_size` ids or an instruction has
     more than `length` words (truncating would silently change the task).
     """
-    vocab = task_vocabulary() if vocab is None else vocab
     if len(vocab) + 2 > vocab_size:
         raise ValueError(f"the task vocabulary has {len(vocab)} words; net.text_vocab={vocab_size} must be >= {len(vocab) + 2}")
     index = {w: i + 2 for i, w in enumerate(vocab)}

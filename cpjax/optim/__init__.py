@@ -13,7 +13,8 @@ from cpjax.optim.quant import (
     make_code_map,
     quantize_blockwise,
 )
-from cpjax.optim.schedule import clip_by_global_norm, clip_grads_by_global_norm, warmup_cosine
+from cpjax.optim.clip import clip_by_global_norm, clip_grads_by_global_norm
+from cpjax.optim.schedule import warmup_cosine
 
 __all__ = [
     "SIGNED_CODE",

@@ -14,11 +14,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-from cpjax.sim.__main__ import EXIT_BAD_INPUT, BadInput, _check_out, _episode, _task
+import cv2
+import jax
+import numpy as np
+
+import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
+from cpjax import cli, io
+from cpjax import render as rd
+from cpjax.errors import BadInput
+from cpjax.sim import media, raycast
+from cpjax.sim.rollout import sample_episode
+from cpjax.sim.tasks import get_task
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -38,9 +47,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def _colour_depth(depth, hit):
     """Depth [H, W] (camera units, any range) -> uint8 [H, W, 3], near bright; black background."""
-    import cv2
-    import numpy as np
-
     if hit.any():
         lo, hi = float(depth[hit].min()), float(depth[hit].max())
         x = np.clip((depth - lo) / max(hi - lo, 1e-6), 0.0, 1.0)
@@ -51,7 +57,7 @@ def _colour_depth(depth, hit):
 
 
 def cmd_show(args) -> int:
-    task = _task(args.task)
+    task = get_task(args.task)
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise BadInput(f"--out must name a .png file, got {str(out)!r}")
@@ -61,19 +67,12 @@ def cmd_show(args) -> int:
         raise BadInput(f"--fov must be in (0, 180) degrees, got {args.fov}")
     if not args.scale > 0:
         raise BadInput(f"--scale must be > 0, got {args.scale}")
-    _check_out(out, args.overwrite)
-    world, st, variation = _episode(task, args.seed, args.variation)
-
-    import cv2
-    import jax
-    import numpy as np
-
-    from cpjax import render as rd
-    from cpjax.sim import camera, media
+    cli.check_out(out, args.overwrite)
+    world, st, variation = sample_episode(task, args.seed, args.variation)
 
     @jax.jit
     def draw(d, ep):
-        fr = camera.render(world, d, ep.geom_rgba)
+        fr = raycast.render(world, d, ep.geom_rgba)
         keyframes, _ = task.expert(world, d, ep)
         cloud = rd.fuse(fr.rgb, fr.depth, fr.K, fr.cam2world)
         pts = rd.normalise(cloud.xyz)
@@ -97,14 +96,8 @@ def cmd_show(args) -> int:
                            max(6, args.size // 16), 1)
     sheet = np.concatenate([media.contact_sheet(rgb, names=names, scale=1),
                             media.contact_sheet(depth, names=[n + " depth" for n in names], scale=1)], axis=0)
-    out.resolve().parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.png")
-    try:
+    with io.atomic_file(out) as tmp:
         media.write_png(tmp, sheet)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
                       "instruction": task.instruction(variation), "views": names, "size": args.size,
                       "zoom_centre_world": [round(float(x), 4) for x in target],
@@ -113,18 +106,9 @@ def cmd_show(args) -> int:
 
 
 def main(argv=None) -> int:
-    from cpjax._cache import enable_compile_cache
-
     args = _parser().parse_args(argv)
-    enable_compile_cache()
-    try:
-        return {"show": cmd_show}[args.cmd](args)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return cli.run({"show": cmd_show}[args.cmd], args)
 
 
 if __name__ == "__main__":
-    import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
-
     sys.exit(main())

@@ -11,7 +11,7 @@ camera and z' = 1 for an orthographic one (a float `perspective` flag selects, s
 units: cube units times `scale`.
 
 Pixel convention: uv = (column, row) with pixel centres at integers, pixel (r, c) covering
-[c - 0.5, c + 0.5) x [r - 0.5, r + 0.5), the convention of `cpjax.losses.gaussian_heatmap`
+[c - 0.5, c + 0.5) x [r - 0.5, r + 0.5), the convention of `cpjax.render.heatmap.gaussian_heatmap`
 and of RVT's image indices. (The simulator's intrinsics put centres at +0.5; `pinhole_camera`
 converts.)
 

@@ -19,8 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpjax import geometry as geo
-
-SCENE_BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)  # x_min, y_min, z_min, x_max, y_max, z_max (m)
+from cpjax.schema import SCENE_BOUNDS
 
 
 class Cloud(NamedTuple):

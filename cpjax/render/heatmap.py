@@ -33,11 +33,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax.losses.action import gaussian_heatmap
 from cpjax.render import cameras as camlib
 
 SIGMA = 1.5  # px, RVT-2's target width
 TOP_K = 64  # columns of the orthographic search re-scored with the dynamic view
+
+
+def gaussian_heatmap(
+    uv: jax.Array, height: int, width: int, sigma: float = 1.5, cutoff: float = 3.0
+) -> jax.Array:
+    """Per-view translation targets: a Gaussian at each projected point, normalised to sum 1.
+
+    uv: (..., 2) pixel coordinates (u = column, v = row; pixel centres at integers).
+    sigma: in pixels (1.5 in RVT-2); values beyond `cutoff` sigmas are zeroed so far pixels
+    carry no target mass. Returns (..., H, W) float32; all zeros when the point lies more than
+    `cutoff` sigmas outside the image (such a view then adds nothing to the loss).
+    """
+    cols = jnp.arange(width, dtype=jnp.float32)
+    rows = jnp.arange(height, dtype=jnp.float32)
+    du = cols - uv[..., 0, None]  # [..., W]
+    dv = rows - uv[..., 1, None]  # [..., H]
+    d2 = dv[..., :, None] ** 2 + du[..., None, :] ** 2  # [..., H, W]
+    hm = jnp.where(d2 <= (cutoff * sigma) ** 2, jnp.exp(-d2 / (2.0 * sigma**2)), 0.0)
+    total = jnp.sum(hm, axis=(-2, -1), keepdims=True)
+    return hm / jnp.where(total > 0, total, 1.0)
 
 
 def _as_set(cams: camlib.VirtualCamera) -> camlib.VirtualCamera:
@@ -71,7 +90,7 @@ def project_point(cams: camlib.VirtualCamera, point: jax.Array) -> tuple[jax.Arr
 @functools.partial(jax.jit, static_argnames=("sigma",))
 def heatmap_targets(cams: camlib.VirtualCamera, point: jax.Array, sigma: float = SIGMA) -> jax.Array:
     """Translation targets [V, H, W]: a Gaussian (sigma px) at the point's projection in each
-    view, normalised to sum 1 (`cpjax.losses.gaussian_heatmap`, 3-sigma cut-off).
+    view, normalised to sum 1 (`gaussian_heatmap`, 3-sigma cut-off).
 
     point: [3] in the CUBE frame (`cloud.normalise` a world translation first). A view gets
     all zeros when the point projects more than 3 sigma off its image or lies behind a

@@ -17,20 +17,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
+import jax
+import mujoco
+import numpy as np
+
+import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
+from cpjax import cli, io
+from cpjax import config as cfgmod
+from cpjax.errors import BadInput
 from cpjax.progress import Progress
-
-EXIT_BAD_INPUT = 2
-
-
-class BadInput(Exception):
-    """A user error: reported as one line, exit code 2."""
+from cpjax.schema import CAMERA_NAMES
+from cpjax.sim import dataset, generate, media, raycast, rollout
+from cpjax.sim.tasks import TASKS, get_task, get_tasks
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -58,74 +60,24 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _task(name: str):
-    from cpjax.sim.tasks import get_task
-
-    try:
-        return get_task(name)
-    except ValueError as e:
-        raise BadInput(str(e)) from None
-
-
-def _tasks(names: str):
-    if names.strip() == "all":
-        from cpjax.sim.tasks import TASKS
-
-        return list(TASKS.values())
-    out = [_task(n) for n in names.split(",") if n.strip()]
-    if not out:
-        raise BadInput("no task given: --tasks needs at least one name")
-    return out
-
-
-def _check_out(path: Path, overwrite: bool):
-    if path.exists() and not overwrite:
-        raise BadInput(f"output {str(path)!r} exists; pass --overwrite to replace it")
-    probe = path.resolve().parent
-    while not probe.exists():
-        probe = probe.parent
-    try:  # a real write, not os.access: root passes access checks on read-only file systems
-        with tempfile.TemporaryFile(dir=probe):
-            pass
-    except OSError:
-        raise BadInput(f"output {str(path)!r} cannot be written: {str(probe)!r} is not a writable directory") from None
-
-
 def cmd_tasks(_args) -> int:
-    from cpjax.sim.tasks import TASKS
-
     for t in TASKS.values():
         print(f"{t.name:32s} {t.n_variations:3d} variations   \"{t.template}\"")
     return 0
 
 
 def cmd_generate(args) -> int:
-    from cpjax import config as cfgmod
-
-    tasks = _tasks(args.tasks)
+    tasks = get_tasks(args.tasks)
     if args.episodes < 1:
         raise BadInput(f"--episodes must be >= 1, got {args.episodes}")
-    try:
-        cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
-    except cfgmod.ConfigError as e:
-        raise BadInput(str(e)) from None
-    out = Path(args.out)
-    _check_out(out, args.overwrite)
-
-    import jax
-
-    from cpjax.sim import dataset, generate
-
+    cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
+    out = cli.check_out(args.out, args.overwrite)
     meta = {"config": args.config, "overrides": args.set, "seed": args.seed, "episodes": args.episodes,
             "tasks": [t.name for t in tasks]}
     total = args.episodes * len(tasks)
     bar = Progress(total, "generate")
     report, t0 = {}, time.time()
-    try:
-        writer = dataset.DatasetWriter(out, overwrite=args.overwrite, meta=meta)
-    except dataset.DatasetError as e:
-        raise BadInput(str(e)) from None
-    with writer:
+    with dataset.DatasetWriter(out, overwrite=args.overwrite, meta=meta) as writer:
         # The tasks' programs compile side by side (on the CPU a group at a time, see
         # generate.demo_program_groups); compile_seconds sums the waits for them.
         ti, compile_s, t_wait = 0, 0.0, time.time()
@@ -150,97 +102,39 @@ def cmd_generate(args) -> int:
     return 0
 
 
-def _episode(task, seed: int, variation):
-    """Sample one episode: (world, initial state, variation)."""
-    import jax
-    import jax.numpy as jnp
-
-    from cpjax.sim import rollout
-
-    if variation is None:
-        variation = int(jax.random.randint(jax.random.PRNGKey(seed + 7919), (), 0, task.n_variations))
-    try:
-        task.check_variation(variation)
-    except ValueError as e:
-        raise BadInput(str(e)) from None
-    world = task.world()
-    st = jax.jit(lambda k, v: rollout.reset(world, task, k, v))(jax.random.PRNGKey(seed), jnp.int32(variation))
-    return world, st, variation
-
-
 def cmd_render(args) -> int:
-    task = _task(args.task)
-    out = Path(args.out)
-    _check_out(out, args.overwrite)
-    world, st, variation = _episode(task, args.seed, args.variation)
-
-    import jax
-    import mujoco
-    import numpy as np
-
-    from cpjax.sim import camera, media
-
-    fr = jax.jit(lambda d, rgba: camera.render(world, d, rgba, shadows=args.shadows))(st.d, st.ep.geom_rgba)
+    task = get_task(args.task)
+    out = cli.check_out(args.out, args.overwrite)
+    world, st, variation = rollout.sample_episode(task, args.seed, args.variation)
+    fr = jax.jit(lambda d, rgba: raycast.render(world, d, rgba, shadows=args.shadows))(st.d, st.ep.geom_rgba)
     fr = jax.tree.map(np.asarray, fr)
-    out.resolve().parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
-    try:
-        media.write_png(tmp / "cameras.png", media.contact_sheet(fr.rgb, fr.depth, names=_camera_names()))
+    with io.atomic_dir(out) as tmp:
+        media.write_png(tmp / "cameras.png", media.contact_sheet(fr.rgb, fr.depth, names=CAMERA_NAMES))
         np.save(tmp / "depth.npy", fr.depth.astype(np.float32))
         np.save(tmp / "qpos.npy", np.asarray(st.d.qpos))
         cams = [{"name": n, "width": int(fr.rgb.shape[2]), "height": int(fr.rgb.shape[1]),
-                 "K": fr.K[i].tolist(), "cam2world": fr.cam2world[i].tolist()} for i, n in enumerate(_camera_names())]
+                 "K": fr.K[i].tolist(), "cam2world": fr.cam2world[i].tolist()} for i, n in enumerate(CAMERA_NAMES)]
         (tmp / "cameras.json").write_text(json.dumps({"task": task.name, "seed": args.seed, "variation": variation,
                                                       "instruction": task.instruction(variation), "cameras": cams}, indent=1))
         m = mujoco.MjModel.from_xml_string(world.xml)  # mj_saveLastXML saves the last loaded XML
         m.body_pos[:] = np.asarray(st.ep.body_pos)
         m.geom_rgba[:] = np.asarray(st.ep.geom_rgba)
         mujoco.mj_saveLastXML(str(tmp / "scene.xml"), m)
-        _replace_dir(tmp, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
                       "instruction": task.instruction(variation)}))
     return 0
 
 
-def _camera_names():
-    from cpjax.sim.scene import CAMERA_NAMES
-
-    return CAMERA_NAMES
-
-
-def _replace_dir(tmp: Path, out: Path):
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink()
-    else:
-        os.replace(tmp, out)
-
-
 def cmd_video(args) -> int:
-    task = _task(args.task)
+    task = get_task(args.task)
     out = Path(args.out)
     if out.suffix.lower() != ".mp4":
         raise BadInput(f"--out must name an .mp4 file, got {str(out)!r}")
-    _check_out(out, args.overwrite)
-    world, st, variation = _episode(task, args.seed, args.variation)
-
-    import numpy as np
-
-    from cpjax.sim import media, rollout
-
+    cli.check_out(out, args.overwrite)
+    world, st, variation = rollout.sample_episode(task, args.seed, args.variation)
     frames, success = rollout.video_frames(world, task, st, shadows=args.shadows)
-    out.resolve().parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}.mp4")
-    try:
+    with io.atomic_file(out) as tmp:
         media.write_mp4(tmp, np.concatenate([frames[:, 0], frames[:, 1]], axis=2), fps=20)
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
                       "instruction": task.instruction(variation), "frames": int(frames.shape[0]),
                       "expert_success": bool(success)}))
@@ -248,18 +142,10 @@ def cmd_video(args) -> int:
 
 
 def main(argv=None) -> int:
-    from cpjax._cache import enable_compile_cache
-
     args = _parser().parse_args(argv)
-    enable_compile_cache()
-    try:
-        return {"tasks": cmd_tasks, "generate": cmd_generate, "render": cmd_render, "video": cmd_video}[args.cmd](args)
-    except BadInput as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    return cli.run({"tasks": cmd_tasks, "generate": cmd_generate, "render": cmd_render, "video": cmd_video}[args.cmd],
+                   args)
 
 
 if __name__ == "__main__":
-    import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
-
     sys.exit(main())

@@ -32,13 +32,14 @@ import hashlib
 import json
 import os
 import re
-import shutil
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 import numpy as np
+
+from cpjax import io
+from cpjax.errors import BadInput
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -55,7 +56,7 @@ _ZIP_UNIX = 3
 _ZIP_FILE_MODE = 0o100644 << 16
 
 
-class DatasetError(Exception):
+class DatasetError(BadInput):
     """A dataset on disk (or being written) is missing, malformed or inconsistent.
 
     The message is one line that names the file or field at fault.
@@ -112,27 +113,6 @@ def _sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # some filesystems refuse fsync on directories; durability is best effort
-        pass
-    finally:
-        os.close(fd)
-
-
-def _remove(path: Path) -> None:
-    """Remove a file, symlink or directory tree; missing is fine."""
-    if path.is_symlink() or path.is_file():
-        path.unlink(missing_ok=True)
-    elif path.exists():
-        shutil.rmtree(path, ignore_errors=True)
-
-
 def _created_stamp() -> str:
     """UTC ISO-8601 time of writing, or SOURCE_DATE_EPOCH's when set (reproducible output)."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
@@ -181,7 +161,7 @@ class DatasetWriter:
             parent.mkdir(parents=True, exist_ok=True)
             if not parent.is_dir():
                 raise NotADirectoryError(parent)
-            self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.tmp-", dir=parent))
+            self._tmp = io.temp_dir_beside(self.path)
         except OSError as e:
             raise DatasetError(f"{parent}: cannot create the dataset's temporary directory here ({e.strerror or e})") from None
         self._tasks: dict[str, dict[str, Any]] = {}
@@ -257,7 +237,7 @@ class DatasetWriter:
     def abort(self) -> None:
         """Discard everything written so far; `out_dir` is left untouched."""
         if self._state == "open":
-            _remove(self._tmp)
+            io.remove(self._tmp)
             self._state = "aborted"
 
     def __enter__(self) -> "DatasetWriter":
@@ -299,29 +279,15 @@ class DatasetWriter:
             f.flush()
             os.fsync(f.fileno())
         for task in self._tasks:
-            _fsync_dir(self._tmp / task)
-        _fsync_dir(self._tmp)
+            io.fsync_dir(self._tmp / task)
+        io.fsync_dir(self._tmp)
 
     def _move_into_place(self) -> None:
-        p, parent = self.path, self.path.parent
-        if os.path.lexists(p):
+        if os.path.lexists(self.path):
             # Checked again: the target may have appeared since construction, and rename(2)
             # would silently replace an empty directory.
             self._check_target()
-            old = Path(tempfile.mkdtemp(prefix=f".{p.name}.old-", dir=parent))
-            aside = old / p.name
-            os.rename(p, aside)
-            try:
-                os.rename(self._tmp, p)
-            except BaseException:
-                os.rename(aside, p)
-                _remove(old)
-                raise
-            _fsync_dir(parent)
-            _remove(old)
-        else:
-            os.rename(self._tmp, p)
-            _fsync_dir(parent)
+        io.replace_dir(self._tmp, self.path)
 
 
 def _merge_fields(have: dict, new: dict, where: str) -> dict:

@@ -22,11 +22,6 @@ from cpjax.sim import rollout
 from cpjax.sim.tasks.base import Task
 
 
-def rollout_config(sim) -> rollout.RolloutConfig:
-    """RolloutConfig of a config.SimConfig."""
-    return rollout.RolloutConfig(control=sim.control, render=True, record_wrist=sim.record_wrist, shadows=sim.shadows)
-
-
 def episode_keys(seed: int, task: Task, start: int, n: int) -> tuple[jax.Array, jax.Array]:
     """Keys [n, 2] and variations [n] of episodes start..start+n-1."""
     idx = jnp.arange(start, start + n)
@@ -67,14 +62,14 @@ def _demo_lowerers(tasks: Sequence[Task], sim, b: int) -> dict:
     """(task name, sim config, batch) -> a function lowering the task's batched demo program."""
     def lower(task):
         keys, variations = episode_keys(0, task, 0, b)
-        return rollout.demo_fn(task.world(sim.scene), task, rollout_config(sim)).lower(keys, variations)
+        return rollout.demo_fn(task.world(sim.scene), task, sim).lower(keys, variations)
 
     return {(t.name, sim, b): functools.partial(lower, t) for t in tasks}
 
 
 def demo_programs(tasks: Sequence[Task], sim, episodes: int) -> list:
     """Compiled batched demo functions (keys [b, 2], variations [b]) -> Demo, one a task, for
-    b = batch_size(sim, episodes), compiled side by side (`sim` is a config.SimConfig) and kept
+    b = batch_size(sim, episodes), compiled side by side (`sim` is a SimConfig) and kept
     for the rest of the process."""
     b = batch_size(sim, episodes)
     compile_missing(_PROGRAMS, _demo_lowerers(tasks, sim, b))
@@ -92,7 +87,7 @@ def demo_program_groups(tasks: Sequence[Task], sim, episodes: int) -> Iterator[l
 
 
 def demo_shards(task: Task, sim, episodes: int, seed: int = 0, fn=None) -> Iterator[dict[str, np.ndarray]]:
-    """Yield the task's demonstrations batch by batch (`sim` is a config.SimConfig); `fn` is
+    """Yield the task's demonstrations batch by batch (`sim` is a SimConfig); `fn` is
     its compiled demo function from `demo_programs`, compiled here when not given."""
     fn = demo_programs([task], sim, episodes)[0] if fn is None else fn
     b = batch_size(sim, episodes)

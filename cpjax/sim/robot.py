@@ -20,7 +20,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
+from mujoco import mjx
 
 from cpjax import geometry as geo
 
@@ -200,3 +202,44 @@ def fk(q: jax.Array, base_pos: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Tool-centre-point pose: (position (3,), rotation (3, 3)) in the world frame."""
     frames = fk_frames(q, base_pos)
     return frames.pos[-1], frames.rot[-1]
+
+
+# --- the arm in a built world -------------------------------------------------------------
+
+
+class Robot(NamedTuple):
+    """Static indices of the arm in a world (see scene.World); NumPy, so usable under jit."""
+
+    arm_qadr: np.ndarray
+    arm_dofadr: np.ndarray
+    finger_qadr: np.ndarray
+    hand_body: int
+    graspable: np.ndarray
+    weld_ids: np.ndarray
+    base_pos: np.ndarray
+
+
+def robot_of(m: mjx.Model) -> Robot:
+    """The arm's static indices, looked up by name in a model built by scene.build_world.
+
+    Graspable objects are the bodies with a weld named "grasp_<body>".
+    """
+    ids = lambda kind, names: [mjx.name2id(m, kind, n) for n in names]  # noqa: E731
+    jnt = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"joint{i + 1}" for i in range(N_ARM)])
+    fng = ids(mujoco.mjtObj.mjOBJ_JOINT, ["finger_left", "finger_right"])
+    welds = [i for i in range(m.neq) if (mjx.id2name(m, mujoco.mjtObj.mjOBJ_EQUALITY, i) or "").startswith("grasp_")]
+    return Robot(
+        arm_qadr=np.asarray(m.jnt_qposadr)[jnt].astype(np.int32),
+        arm_dofadr=np.asarray(m.jnt_dofadr)[jnt].astype(np.int32),
+        finger_qadr=np.asarray(m.jnt_qposadr)[fng].astype(np.int32),
+        hand_body=mjx.name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand"),
+        graspable=np.asarray(m.eq_obj2id)[welds].astype(np.int32),
+        weld_ids=np.asarray(welds, np.int32),
+        base_pos=np.asarray(BASE_POS, np.float32),
+    )
+
+
+def tcp_pose(d: mjx.Data, rb: Robot) -> tuple[jax.Array, jax.Array]:
+    """Tool centre point (position (3,), quaternion (4,)) from the arm joints in d."""
+    p, r = fk(d.qpos[rb.arm_qadr], rb.base_pos)
+    return p, geo.mat_to_quat(r)

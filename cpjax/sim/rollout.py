@@ -23,18 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from cpjax.sim import camera, control, scene
+from cpjax.errors import BadInput
+from cpjax.schema import CAMERA_NAMES, Observation, Proprio, pack_proprio
+from cpjax.sim import control, grasp, raycast, robot, scene
+from cpjax.sim.config import SimConfig
 from cpjax.sim.tasks import base
-
-
-@dataclasses.dataclass(frozen=True)
-class RolloutConfig:
-    """Static options of batched rollouts."""
-
-    control: control.ControlConfig = control.ControlConfig(record_every=25)
-    render: bool = True  # cameras at every keyframe (off: physics-only benchmarks)
-    record_wrist: bool = True  # wrist frames along motions (needs control.record_every > 0)
-    shadows: bool = False
 
 
 class EnvState(NamedTuple):
@@ -45,23 +38,6 @@ class EnvState(NamedTuple):
     k: jax.Array  # int32, keyframes executed so far
     failed: jax.Array  # bool, an action failed (unreachable pose, bad input)
     reason: jax.Array  # int32, the first failure's control.REASONS code
-
-
-class Observation(NamedTuple):
-    """What the policy sees before a keyframe. Images [4, H, W, ...] in CAMERA_NAMES order."""
-
-    rgb: jax.Array  # uint8 [4, H, W, 3]
-    depth: jax.Array  # float32 [4, H, W], metres, z along the optical axis, 0 = no hit
-    intrinsics: jax.Array  # [4, 3, 3]
-    cam2world: jax.Array  # [4, 4, 4], OpenCV
-    proprio: jax.Array  # [11]: gripper open, finger widths (2), keyframe index, then the hand's
-    # (tool centre point's) world position (3) and orientation (4, w x y z): PROPRIO_LAYOUT
-
-
-# Where each quantity sits in `Observation.proprio` (and in a dataset's "proprio" field).
-PROPRIO_LAYOUT = {"gripper_open": slice(0, 1), "fingers": slice(1, 3), "keyframe": slice(3, 4),
-                  "hand_pos": slice(4, 7), "hand_quat": slice(7, 11)}
-PROPRIO_SIZE = 11
 
 
 class WristFrames(NamedTuple):
@@ -85,40 +61,40 @@ def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Ar
     d = mjx.make_data(world.mjx_model, impl="jax")
     ctrl = jnp.zeros(world.mj_model.nu).at[:7].set(qpos[world.arm_qadr]).at[7:9].set(qpos[world.finger_qadr])
     d = d.replace(qpos=qpos, ctrl=ctrl)
-    d = control.forward(m, d)
+    d = grasp.forward(m, d)
     return EnvState(d, ep, jnp.int32(0), jnp.bool_(False), jnp.int32(control.OK))
 
 
-def observe(world: scene.World, st: EnvState, cfg: RolloutConfig) -> Observation:
+def observe(world: scene.World, st: EnvState, cfg: SimConfig) -> Observation:
     """Render the four cameras and read proprioception."""
     d = st.d
     fingers = d.qpos[world.finger_qadr]
     n_arm = len(world.arm_qadr)
     grip_open = (d.ctrl[n_arm] > 0.5 * 0.04).astype(jnp.float32)
-    hand_pos, hand_quat = control.tcp_pose(d, control.robot_of(world.mjx_model))
-    proprio = jnp.concatenate([grip_open[None], fingers, st.k.astype(jnp.float32)[None], hand_pos, hand_quat])
+    hand_pos, hand_quat = robot.tcp_pose(d, robot.robot_of(world.mjx_model))
+    proprio = pack_proprio(Proprio(grip_open[None], fingers, st.k.astype(jnp.float32)[None], hand_pos, hand_quat))
     if cfg.render:
-        fr = camera.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
+        fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
         return Observation(fr.rgb, fr.depth, fr.K, fr.cam2world, proprio)
-    k, c2w = camera.camera_poses(world, d)
+    k, c2w = raycast.camera_poses(world, d)
     s = world.cfg.image_size
     return Observation(jnp.zeros((4, s, s, 3), jnp.uint8), jnp.zeros((4, s, s)), k, c2w, proprio)
 
 
-def _wrist_observer(world: scene.World, ep: base.Episode, rb: control.Robot, cfg: RolloutConfig):
-    wrist = (scene.CAMERA_NAMES.index("wrist"),)
+def _wrist_observer(world: scene.World, ep: base.Episode, rb: robot.Robot, cfg: SimConfig):
+    wrist = (CAMERA_NAMES.index("wrist"),)
 
     def obs(d):
-        fr = camera.render(world, d, ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
-        return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], control.tcp_pose(d, rb)[0])
+        fr = raycast.render(world, d, ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
+        return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], robot.tcp_pose(d, rb)[0])
 
     return obs if (cfg.record_wrist and cfg.control.record_every > 0) else None
 
 
-def step(world: scene.World, task: base.Task, st: EnvState, action: jax.Array, cfg: RolloutConfig):
+def step(world: scene.World, task: base.Task, st: EnvState, action: jax.Array, cfg: SimConfig):
     """Execute one keypose action (9,). Returns (state, ExecInfo)."""
     m = env_model(world, st.ep)
-    rb = control.robot_of(world.mjx_model)
+    rb = robot.robot_of(world.mjx_model)
     d, info = control.execute(m, st.d, action, rb, cfg.control, _wrist_observer(world, st.ep, rb, cfg))
     ep = task.update(world, d, st.ep)
     failed = st.failed | ~info.ok
@@ -139,7 +115,7 @@ class Demo(NamedTuple):
     variation: jax.Array  # int32
 
 
-def demo(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array, cfg: RolloutConfig) -> Demo:
+def demo(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array, cfg: SimConfig) -> Demo:
     """Run the task's expert in one environment and record it (vmap this)."""
     st = reset(world, task, key, variation)
     keyframes, n = task.expert(world, st.d, st.ep)
@@ -154,17 +130,20 @@ def demo(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Arr
     return Demo(obs, keyframes, n, wrist, ok, st.failed, st.reason, st.ep.variation)
 
 
-def batched(fn):
+def batched(fn, vectorise: bool | None = None):
     """Map a one-environment function over a leading batch axis: vmap on accelerators,
     `lax.map` (a loop) on the CPU, where XLA runs vmapped MJX far slower than a loop over
-    environments (measured: 6-block scene, 4 envs, 227 s vmapped vs about 4 s looped)."""
-    if jax.default_backend() == "cpu":
+    environments (measured: 6-block scene, 4 envs, 227 s vmapped vs about 4 s looped).
+    vectorise: True or False forces vmap or the loop (tests run both paths on the CPU)."""
+    if vectorise is None:
+        vectorise = jax.default_backend() != "cpu"
+    if not vectorise:
         return lambda *args: jax.lax.map(lambda a: fn(*a), args)
     return jax.vmap(fn)
 
 
 @functools.lru_cache(maxsize=None)
-def demo_fn(world: scene.World, task: base.Task, cfg: RolloutConfig):
+def demo_fn(world: scene.World, task: base.Task, cfg: SimConfig):
     """Jitted, batched `demo`: (keys [B, 2], variations [B]) -> Demo with leading axis B."""
     return jax.jit(batched(lambda k, v: demo(world, task, k, v, cfg)))
 
@@ -172,14 +151,14 @@ def demo_fn(world: scene.World, task: base.Task, cfg: RolloutConfig):
 def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int = 5, shadows: bool = False):
     """Front and wrist frames (T, 2, H, W, 3) of the expert's episode from state `st`, one
     every `every` substeps, and whether it succeeded. Host-side convenience for the CLI."""
-    cams = (scene.CAMERA_NAMES.index("front"), scene.CAMERA_NAMES.index("wrist"))
+    cams = (CAMERA_NAMES.index("front"), CAMERA_NAMES.index("wrist"))
     ccfg = dataclasses.replace(control.ControlConfig(), record_every=every)
-    rb = control.robot_of(world.mjx_model)
+    rb = robot.robot_of(world.mjx_model)
 
     @jax.jit
     def run(st):
         keyframes, n = task.expert(world, st.d, st.ep)
-        obs = lambda d: camera.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows).rgb  # noqa: E731
+        obs = lambda d: raycast.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows).rgb  # noqa: E731
 
         def body(st, action):
             m = env_model(world, st.ep)
@@ -193,3 +172,17 @@ def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int =
     frames, n, ok = run(st)
     frames = np.asarray(frames)[: int(n)]  # the padding keyframes repeat the last: not shown
     return frames.reshape((-1,) + frames.shape[2:]), bool(ok)
+
+
+def sample_episode(task: base.Task, seed: int, variation: int | None = None):
+    """One sampled, settled episode for the command lines: (world, state, variation). The
+    variation defaults to one drawn from the seed; BadInput if it is out of range."""
+    if variation is None:
+        variation = int(jax.random.randint(jax.random.PRNGKey(seed + 7919), (), 0, task.n_variations))
+    try:
+        task.check_variation(variation)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    world = task.world()
+    st = jax.jit(lambda k, v: reset(world, task, k, v))(jax.random.PRNGKey(seed), jnp.int32(variation))
+    return world, st, variation

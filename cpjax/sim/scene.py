@@ -27,12 +27,11 @@ import numpy as np
 from mujoco import mjx
 
 from cpjax import geometry as geo
+from cpjax.schema import CAMERA_NAMES
 from cpjax.sim import robot
 
 TABLE_Z = 0.752
-SCENE_BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
 ROBOT_BASE = robot.BASE_POS
-CAMERA_NAMES = ("front", "left_shoulder", "right_shoulder", "wrist")
 
 # Static cameras, (eye, look-at target, fovy degrees). Placed like RLBench's: the front camera
 # faces the robot across the table, the shoulder cameras look over the robot's shoulders.

@@ -20,27 +20,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpjax.errors import BadInput
 from cpjax.nets import text
+from cpjax.schema import Observation, Sample
+from cpjax.sim import dataset, generate
+from cpjax.sim.tasks import get_task, vocabulary
 
-SAMPLE_FIELDS = ("rgb", "depth", "intrinsics", "cam2world", "proprio", "action")
+SAMPLE_FIELDS = Observation._fields + ("action",)  # the dataset fields a sample is built from
 
 
-class DataError(ValueError):
+class DataError(BadInput):
     """A dataset that is missing, corrupt or does not hold what the config asks for."""
-
-
-class Samples(NamedTuple):
-    """N keyframe samples (a batch when N = B)."""
-
-    rgb: jax.Array  # uint8 [N, 4, H, W, 3]
-    depth: jax.Array  # float32 [N, 4, H, W]
-    intrinsics: jax.Array  # [N, 4, 3, 3]
-    cam2world: jax.Array  # [N, 4, 4, 4]
-    proprio: jax.Array  # [N, 11]: rollout.PROPRIO_LAYOUT
-    action: jax.Array  # [N, 9]: translation, quaternion (w, x, y, z), gripper open, ignore collision
-    tokens: jax.Array  # int32 [N, L]
-    token_mask: jax.Array  # bool [N, L]
-    task: jax.Array  # int32 [N], index into the config's task list
 
 
 class TaskIndex(NamedTuple):
@@ -78,13 +68,11 @@ def ensure_demos(root: str | os.PathLike, tasks: tuple[str, ...], episodes: int,
     Task i's episodes use seed `seed + 1000 * i`, as `python -m cpjax.sim generate` does, so the
     same tasks give the same demos either way. Impure (simulation and file I/O).
     """
-    from cpjax.sim import dataset, generate
-    from cpjax.sim.tasks import get_task
-
     path = Path(root)
     if (path / dataset.MANIFEST_NAME).exists():
         return path
-    meta = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim)}
+    meta = {"tasks": list(tasks), "episodes": episodes, "seed": seed, "sim": dataclasses.asdict(sim),
+            "vocabulary": list(vocabulary())}
     with dataset.DatasetWriter(path, meta=json.loads(json.dumps(meta, default=str))) as w:
         objs = [get_task(name) for name in tasks]
         # The tasks' programs compile side by side (on the CPU a group at a time).
@@ -101,8 +89,6 @@ def demo_success(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, f
     """{task: the fraction of its demos whose expert succeeded}, from the shards' `success`
     field alone (no checksums: `load_samples` verifies every shard before training). Raises
     DataError naming the dataset, task or shard it cannot read."""
-    from cpjax.sim import dataset
-
     out = {}
     for name in tasks:
         try:
@@ -114,9 +100,11 @@ def demo_success(root: str | os.PathLike, tasks: tuple[str, ...]) -> dict[str, f
 
 
 def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int, text_vocab: int,
-                 successful_only: bool = True, episodes: tuple[int, int] | None = None,
-                 verify: bool = True) -> tuple[Samples, TaskIndex]:
-    """Every keyframe of every (successful) demo of `tasks`, as host arrays, grouped by task.
+                 vocab: tuple[str, ...], successful_only: bool = True, episodes: tuple[int, int] | None = None,
+                 verify: bool = True) -> tuple[Sample, TaskIndex]:
+    """Every keyframe of every (successful) demo of `tasks`, as host arrays, grouped by task;
+    instructions tokenised with the word list `vocab` (`sim.tasks.vocabulary()`, or a
+    checkpoint's own).
 
     episodes: (start, stop) takes each task's demos start..stop-1 (the pipeline trains on the
     first train.episodes and validates on the next train.val_episodes); None takes them all.
@@ -125,8 +113,6 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     the dataset, task or shard when something is missing, fails its checksum or holds fewer
     demos than `episodes` asks for.
     """
-    from cpjax.sim import dataset
-
     wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
     if episodes is not None and not 0 <= episodes[0] < episodes[1]:
         raise DataError(f"{root}: demos {episodes[0]}..{episodes[1] - 1} is not a range of demos")
@@ -166,18 +152,17 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         if len(ep) == 0:
             raise DataError(f"{root}: no successful demo of {name!r} to learn from")
         try:
-            tok, mask = text.tokenize([str(s) for s in d["instruction"]], text_len, text_vocab)
+            tok, mask = text.tokenize([str(s) for s in d["instruction"]], text_len, text_vocab, vocab)
         except ValueError as e:
             raise DataError(f"{root}: {name}: {e}") from None
-        parts.append(Samples(
-            rgb=d["rgb"][ep, kf], depth=d["depth"][ep, kf], intrinsics=d["intrinsics"][ep, kf],
-            cam2world=d["cam2world"][ep, kf], proprio=d["proprio"][ep, kf].astype(np.float32),
-            action=d["action"][ep, kf].astype(np.float32), tokens=tok[ep], token_mask=mask[ep],
-            task=np.full(len(ep), t, np.int32)))
+        obs = Observation(rgb=d["rgb"][ep, kf], depth=d["depth"][ep, kf], intrinsics=d["intrinsics"][ep, kf],
+                          cam2world=d["cam2world"][ep, kf], proprio=d["proprio"][ep, kf].astype(np.float32))
+        parts.append(Sample(obs, action=d["action"][ep, kf].astype(np.float32), tokens=tok[ep], token_mask=mask[ep],
+                            task=np.full(len(ep), t, np.int32)))
         starts.append(n)
         counts.append(len(ep))
         n += len(ep)
-    samples = Samples(*[np.concatenate(f) for f in zip(*parts)])
+    samples = jax.tree.map(lambda *f: np.concatenate(f), *parts)
     return samples, TaskIndex(np.asarray(starts, np.int32), np.asarray(counts, np.int32))
 
 
@@ -189,6 +174,6 @@ def draw(key: jax.Array, index: TaskIndex, batch: int) -> jax.Array:
     return index.starts[t] + jnp.minimum((u * index.counts[t]).astype(jnp.int32), index.counts[t] - 1)
 
 
-def gather(samples: Samples, idx: jax.Array) -> Samples:
+def gather(samples: Sample, idx: jax.Array) -> Sample:
     """samples[idx] on every field."""
     return jax.tree.map(lambda x: x[idx], samples)

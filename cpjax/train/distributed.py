@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int) -> None:
@@ -49,3 +50,19 @@ def local_value(x):
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         return np.asarray(x.addressable_data(0))
     return np.asarray(x)
+
+
+def make_mesh(devices=None) -> jax.sharding.Mesh:
+    """A 1-D mesh "data" over `devices` (default: every device of every process)."""
+    return jax.sharding.Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
+
+
+def batch_sharding(mesh) -> NamedSharding:
+    """A leading batch (or environment) axis split over the mesh's devices."""
+    return NamedSharding(mesh, P("data"))
+
+
+def replicate(tree, mesh):
+    """Every leaf, whole, on every device of `mesh` (which may span processes)."""
+    sharding = NamedSharding(mesh, P())
+    return jax.tree.map(lambda x: global_array(x, sharding), tree)

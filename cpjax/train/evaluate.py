@@ -11,9 +11,12 @@ Episode i of seed s of task t gets key fold_in(PRNGKey(eval.seed + 1000 s + t), 
 
 from __future__ import annotations
 
-import dataclasses
+import argparse
 import functools
+import json
+import sys
 import time
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -22,13 +25,19 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from cpjax import cli, io
 from cpjax._compile import compile_missing, live_programs, program_groups
-from cpjax.nets import policy, text
-from cpjax.sim import rollout
+from cpjax.errors import BadInput
+from cpjax.nets import text
+from cpjax.schema import CAMERA_NAMES
+from cpjax.sim import media, rollout
 from cpjax.sim.generate import episode_keys
-from cpjax.sim.scene import CAMERA_NAMES
-from cpjax.train.distributed import global_array, local_value
-from cpjax.train.step import make_mesh
+from cpjax.sim.tasks import get_task, get_tasks, vocabulary
+from cpjax.train import checkpoint
+from cpjax.train import inputs as inputlib
+from cpjax.train.loop import CKPT_NAME
+from cpjax.train.state import init_state
+from cpjax.train.distributed import global_array, local_value, make_mesh
 
 
 class EvalOut(NamedTuple):
@@ -36,11 +45,6 @@ class EvalOut(NamedTuple):
     steps: jax.Array  # int32 [E] keyframe steps taken
     failed: jax.Array  # bool [E] an action failed
     frames: jax.Array | None  # uint8 [max_steps + 1, E, H, W, 3] front camera, or None
-
-
-def rollout_config(cfg) -> rollout.RolloutConfig:
-    ctrl = dataclasses.replace(cfg.sim.control, record_every=0)  # no wrist frames while evaluating
-    return rollout.RolloutConfig(control=ctrl, render=True, record_wrist=False, shadows=cfg.sim.shadows)
 
 
 @functools.lru_cache(maxsize=None)
@@ -51,8 +55,8 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
     still only hold their state): the sweep's worst-case time, for benchmarks.
     mesh: a 1-D device mesh ("data"); the E environments are split over its devices (E a
     multiple of its size), each device stepping its own slice; parameters are replicated."""
-    rc = rollout_config(cfg)
-    net, max_steps = cfg.net, cfg.eval.max_steps
+    rc = cfg.sim.without_recording()
+    max_steps = cfg.eval.max_steps
     front = CAMERA_NAMES.index("front")
     on = rollout.batched
 
@@ -71,7 +75,7 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
             ob = on(lambda x: rollout.observe(world, x, rc))(st)
             if video:
                 frames = frames.at[i].set(ob.rgb[:, front])
-            action = policy.act(params, ob.rgb, ob.depth, ob.intrinsics, ob.cam2world, ob.proprio, tokens, mask, net)
+            action = inputlib.infer(params, ob, tokens, mask, cfg).action
             new, _ = on(lambda x, a: rollout.step(world, task, x, a, rc))(st, action)
             ok = on(lambda x: task.success(world, x.d, x.ep))(new)
             keep = lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
@@ -149,11 +153,9 @@ def _place(x, sharding):
     return global_array(local_value(x), sharding)
 
 
-def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh):
+def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab):
     """Each task's sweep: [(program key, arguments, variations)] in task order, and
     {program key: its lowerer} (the key: the jitted program and its argument signature)."""
-    from cpjax.sim.tasks import get_task
-
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     params = jax.tree.map(lambda x: _place(x, rep), params)
@@ -166,7 +168,7 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh):
         ks, vs = zip(*[episode_keys(cfg.eval.seed + 1000 * s + ti, task, 0, episodes) for s in range(seeds)])
         keys, variations = np.concatenate(ks), np.concatenate(vs)
         instr = [task.instruction(int(v)) for v in variations]
-        tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab)
+        tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab, vocab or vocabulary())
         pad = lambda a: np.concatenate([a, np.repeat(a[:1], e_pad - e, axis=0)])  # noqa: E731
         args = (params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
@@ -176,7 +178,7 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh):
 
 
 def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0,
-               full_length: bool = False, mesh=None) -> int:
+               full_length: bool = False, mesh=None, vocab: tuple[str, ...] = ()) -> int:
     """Compile the programs of `evaluate` with the same arguments ahead of it, so that it then
     compiles nothing: the pipeline runs this in a thread while training runs, and the tasks'
     programs (MJX worlds with the policy in the loop, a minute or more each to compile on a GPU
@@ -187,7 +189,7 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
     (`_compile.live_programs`: more than six tasks on the CPU), as `evaluate` then compiles
     and releases them a group at a time.
     """
-    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh)
+    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab)
     if live_programs(len(lowerers)) < len(lowerers):
         return 0
     todo = [k for k in lowerers if k not in _PROGRAMS]
@@ -196,16 +198,18 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
 
 
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
-             full_length: bool = False, mesh=None):
+             full_length: bool = False, mesh=None, vocab: tuple[str, ...] = ()):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
     first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
+    vocab: the policy's instruction vocabulary (a checkpoint's own; empty: this code's,
+    `sim.tasks.vocabulary()`).
 
     Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
     batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
     every process, see cpjax.train.distributed).
     """
     results, videos = {}, {}
-    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh)
+    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab)
     # Every task's sweep compiles side by side, once a process (or ahead, in `precompile`); on
     # the CPU at most `_compile.live_programs` tasks' programs are held at once (their memory
     # mappings are limited), so there several groups compile one after the other, each
@@ -234,10 +238,64 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    from cpjax.train.__main__ import run_evaluate_cli
+def write_results(out: Path, results: dict, videos: dict, fps: int = 2) -> str:
+    """results.json, results.md (the Markdown table) and videos/TASK_I.mp4 in `out`, each
+    written atomically; returns the table."""
+    table = markdown_table(results)
+    io.write_text(out / "results.json", json.dumps(results, indent=1, sort_keys=True, allow_nan=False))
+    io.write_text(out / "results.md", table + "\n")
+    for task, clips in videos.items():
+        for j, frames in enumerate(clips):
+            with io.atomic_file(out / "videos" / f"{task}_{j}.mp4") as tmp:
+                media.write_mp4(tmp, frames, fps=fps)
+    return table
 
-    return run_evaluate_cli(argv)
+
+def progress_line(task: str, seconds: float) -> None:
+    """The sweep's progress on stderr: one line a task."""
+    sys.stderr.write(f"evaluate {task}: {seconds:.1f}s\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m cpjax.train.evaluate", description="evaluate a checkpoint")
+    p.add_argument("--ckpt", required=True, help="a checkpoint directory (RUN/checkpoint) or a run directory")
+    p.add_argument("--tasks", default=None, help="comma-separated (default: the tasks it was trained on)")
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None)
+    p.add_argument("--video", type=int, default=0, help="write this many rollouts a task as mp4")
+    p.add_argument("--out", default=None, help="where results go (default: the run directory)")
+    return p
+
+
+def _evaluate(args) -> int:
+    ckpt = Path(args.ckpt)
+    if (ckpt / CKPT_NAME / "meta.json").exists():
+        ckpt = ckpt / CKPT_NAME
+    cfg = checkpoint.config_of(ckpt)
+    tasks = tuple(t.name for t in get_tasks(args.tasks or cfg.train.tasks))
+    episodes = args.episodes or cfg.eval.episodes
+    seeds = args.seeds or cfg.eval.seeds
+    if episodes < 1 or seeds < 1 or args.video < 0:
+        raise BadInput(f"--episodes and --seeds must be >= 1 and --video >= 0, got {episodes}, {seeds}, {args.video}")
+    # Only the network's fields matter to evaluation: a checkpoint that predates a training
+    # field (its config lacks it) still evaluates.
+    state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
+    t0 = time.time()
+    results, videos = evaluate(state.params, cfg, tasks, episodes, seeds, args.video, progress_line,
+                               vocab=checkpoint.read_vocab(ckpt))
+    out = Path(args.out) if args.out else ckpt.parent
+    print(write_results(out, results, videos))
+    n = episodes * seeds * len(tasks)
+    dt = time.time() - t0
+    print(json.dumps({"ckpt": str(ckpt), "episodes": n, "seconds": round(dt, 1), "episodes_per_second": round(n / dt, 2),
+                      "device": jax.devices()[0].device_kind,
+                      "average_success": sum(r["success_mean"] for r in results.values()) / len(results)}))
+    return 0
+
+
+def main(argv=None) -> int:
+    """`python -m cpjax.train.evaluate --ckpt DIR ...`: a checkpoint's evaluation sweep."""
+    return cli.run(_evaluate, _parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -13,9 +13,11 @@ from typing import NamedTuple
 import jax
 
 from cpjax.progress import Progress
+from cpjax.sim.tasks import vocabulary
 from cpjax.train import checkpoint, data
-from cpjax.train.distributed import is_writer, local_value
-from cpjax.train.step import TrainState, init_state, make_mesh, make_train_step, replicate
+from cpjax.train.distributed import is_writer, local_value, make_mesh, replicate
+from cpjax.train.state import TrainState, init_state
+from cpjax.train.step import make_train_step
 
 CKPT_NAME = "checkpoint"
 METRICS_NAME = "metrics.jsonl"
@@ -27,6 +29,7 @@ class TrainError(RuntimeError):
 
 class TrainResult(NamedTuple):
     state: TrainState
+    vocab: tuple[str, ...]  # the instruction vocabulary it trained with
     steps: int
     seconds: float  # wall time of the loop (compilation included)
     samples_per_second: float  # after the first (compiling) step
@@ -48,15 +51,17 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     Raises data.DataError, checkpoint.CheckpointError, TrainError.
     """
     out = Path(out_dir)
-    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab,
-                                       episodes=(0, cfg.train.episodes))
-    mesh = make_mesh()
     state = init_state(cfg)
     ckpt = out / CKPT_NAME
-    if resume:
+    vocab = vocabulary()
+    if resume:  # the instruction ids it learnt stay its own
         state = checkpoint.restore(ckpt, state, cfg)
+        vocab = checkpoint.read_vocab(ckpt) or vocab
     elif ckpt.exists():
         raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, vocab,
+                                       episodes=(0, cfg.train.episodes))
+    mesh = make_mesh()
     writer = is_writer()  # in a multi-process run, process 0 writes
     if writer:
         out.mkdir(parents=True, exist_ok=True)
@@ -89,9 +94,9 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
                     log.flush()
                 bar.show(done, f"loss {last['total']:.3f}")
             if writer and (done % cfg.train.ckpt_every == 0 or done == total):
-                checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg)
+                checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg, vocab=vocab)
     jax.block_until_ready(state)
     dt = time.time() - t0
     n_after = total - start - 1
     sps = n_after * cfg.train.batch / (time.time() - t_first) if (t_first and n_after > 0) else 0.0
-    return TrainResult(state, total - start, dt, sps, last)
+    return TrainResult(state, vocab, total - start, dt, sps, last)

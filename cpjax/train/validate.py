@@ -28,9 +28,10 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from cpjax import geometry as geo
 from cpjax.nets import policy
-from cpjax.train import data
-from cpjax.train.distributed import global_array, local_value
-from cpjax.train.step import make_mesh
+from cpjax.schema import Sample, action_parts, proprio_parts
+from cpjax.sim.tasks import get_task
+from cpjax.train import data, inputs
+from cpjax.train.distributed import global_array, local_value, make_mesh
 
 # Thresholds of the summary: translation within 5 mm, 1 cm and 2 cm (the sigmas of
 # keypose_noise.py); rotation within 10 degrees, two of the 72 bins of 5 degrees an axis.
@@ -39,23 +40,19 @@ ROT_WITHIN_DEG = 10.0
 
 
 @functools.lru_cache(maxsize=None)
-def _infer_fn(net):
-    def run(params, s: data.Samples):
-        return policy.infer(params, s.rgb, s.depth, s.intrinsics, s.cam2world, s.proprio, s.tokens, s.token_mask,
-                            net)
-
-    return jax.jit(run)
+def _infer_fn(cfg):
+    return jax.jit(lambda params, s: inputs.infer(params, s.obs, s.tokens, s.token_mask, cfg))
 
 
-def predict(params, samples: data.Samples, cfg, batch: int = 64, mesh=None) -> policy.Inference:
+def predict(params, samples: Sample, cfg, batch: int = 64, mesh=None) -> policy.Inference:
     """The policy's Inference for every sample (host arrays [N, ...]), in batches of `batch`
     (rounded up to a multiple of the device count) split over the devices of `mesh`."""
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     params = jax.tree.map(lambda x: global_array(local_value(x), rep), params)
-    n = int(samples.rgb.shape[0])
+    n = int(samples.action.shape[0])
     b = -(-min(batch, max(n, 1)) // mesh.size) * mesh.size
-    fn = _infer_fn(cfg.net)
+    fn = _infer_fn(cfg)
     outs = []
     for lo in range(0, n, b):
         idx = np.minimum(np.arange(lo, lo + b), n - 1)  # the last batch repeats the last sample
@@ -98,25 +95,26 @@ def nearest_accepted(pred_point: np.ndarray, action: np.ndarray, keyframe: np.nd
     for lo, hi in zip(*demo_bounds(keyframe)):
         for i in range(lo, hi):
             cand = lo + np.asarray(interchangeable(int(keyframe[i]), int(hi - lo)), int)
-            out[i] = cand[np.argmin(np.linalg.norm(action[cand, :3] - pred_point[i], axis=-1))]
+            out[i] = cand[np.argmin(np.linalg.norm(action_parts(action[cand]).translation - pred_point[i], axis=-1))]
     return out
 
 
-def summarise(pred: policy.Inference, samples: data.Samples, symmetry: int, demos: int,
+def summarise(pred: policy.Inference, samples: Sample, symmetry: int, demos: int,
               interchangeable=None) -> dict:
     """The error figures of one task's held-out samples (host arrays) as a JSON-able dict:
     overall, and by keyframe index (proprioception's last entry). Each prediction is scored
     against the nearest keypose `interchangeable` accepts (`Task.interchangeable`; default:
     the expert's own); `other_accepted` is the fraction where that was not the expert's."""
-    k = np.asarray(samples.proprio)[:, 3].round().astype(int)
-    chosen = nearest_accepted(pred.action[:, :3], np.asarray(samples.action), k, interchangeable)
+    k = np.asarray(proprio_parts(np.asarray(samples.obs.proprio)).keyframe[:, 0]).round().astype(int)
+    p = action_parts(np.asarray(pred.action))
+    chosen = nearest_accepted(p.translation, np.asarray(samples.action), k, interchangeable)
     other = chosen != np.arange(len(k))
-    action = np.asarray(samples.action)[chosen]
-    trans = 1000.0 * np.linalg.norm(pred.action[:, :3] - action[:, :3], axis=-1)  # mm
-    stage1 = 1000.0 * np.linalg.norm(pred.point1 - action[:, :3], axis=-1)
-    rot = rotation_error_deg(pred.action[:, 3:7], action[:, 3:7], symmetry)
-    grip = (pred.action[:, 7] > 0.5) == (action[:, 7] > 0.5)
-    coll = (pred.action[:, 8] > 0.5) == (action[:, 8] > 0.5)
+    a = action_parts(np.asarray(samples.action)[chosen])
+    trans = 1000.0 * np.linalg.norm(p.translation - a.translation, axis=-1)  # mm
+    stage1 = 1000.0 * np.linalg.norm(pred.point1 - a.translation, axis=-1)
+    rot = rotation_error_deg(p.quat, a.quat, symmetry)
+    grip = (p.gripper_open[:, 0] > 0.5) == (a.gripper_open[:, 0] > 0.5)
+    coll = (p.ignore_collision[:, 0] > 0.5) == (a.ignore_collision[:, 0] > 0.5)
 
     def figures(m):
         return {
@@ -137,14 +135,13 @@ def summarise(pred: policy.Inference, samples: data.Samples, symmetry: int, demo
     return out
 
 
-def validate(params, cfg, data_dir, tasks: tuple[str, ...], first: int, count: int, mesh=None,
-             verify: bool = True) -> dict:
+def validate(params, cfg, data_dir, tasks: tuple[str, ...], first: int, count: int, vocab: tuple[str, ...],
+             mesh=None, verify: bool = True) -> dict:
     """{task: summarise(...)} over each task's successful demos first..first+count-1 of the
-    dataset in `data_dir` (checksums checked unless not `verify`). Raises data.DataError (too
-    few demos, none successful, unreadable)."""
-    from cpjax.sim.tasks import get_task
-
-    samples, index = data.load_samples(data_dir, tasks, cfg.net.text_len, cfg.net.text_vocab,
+    dataset in `data_dir` (checksums checked unless not `verify`), instructions tokenised with
+    the policy's vocabulary `vocab`. Raises data.DataError (too few demos, none successful,
+    unreadable)."""
+    samples, index = data.load_samples(data_dir, tasks, cfg.net.text_len, cfg.net.text_vocab, vocab,
                                        episodes=(first, first + count), verify=verify)
     pred = predict(params, samples, cfg, batch=cfg.train.batch, mesh=mesh)
     out = {}

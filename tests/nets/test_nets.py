@@ -12,7 +12,8 @@ import pytest
 from cpjax import optim
 from cpjax.losses import soft_cross_entropy
 from cpjax.nets import heads, layers, mvt, policy, text
-from cpjax.sim.tasks import TASKS
+from cpjax.schema import PROPRIO, words
+from cpjax.sim.tasks import TASKS, vocabulary
 
 CFG = mvt.NetConfig(image_size=16, patch=4, width=32, heads=2, depth_view=1, depth_joint=1, im_channels=8,
                     text_len=8, text_depth=1, head_hidden=16)
@@ -35,10 +36,30 @@ def test_layer_shapes():
 
 
 def test_layer_norm_and_group_norm_normalise():
+    # Layer norm: each row has mean 0 and standard deviation 1 (biased, as it divides by the
+    # variance over the row; eps = 1e-5 against a variance of 9 moves it by under 1e-5).
     x = jax.random.normal(KEY, (4, 16)) * 3 + 5
     y = layers.layer_norm(layers.init_norm(16), x)
     np.testing.assert_allclose(jnp.mean(y, -1), 0, atol=1e-5)
     np.testing.assert_allclose(jnp.std(y, -1), 1, atol=1e-3)
+    # Group norm over [H, W, C/groups]: with 4 groups of 3 channels, each group of each image
+    # has mean 0 and std 1, whatever the group's own offset and scale; a single channel of a
+    # group does not (its share of the group's spread is its own), so the statistics are the
+    # group's, not the channel's nor the whole image's.
+    scale = jnp.repeat(jnp.array([1.0, 4.0, 0.5, 10.0]), 3)
+    offset = jnp.repeat(jnp.array([-3.0, 0.0, 7.0, 100.0]), 3)
+    noise = jax.random.normal(KEY, (2, 5, 6, 12)).at[..., 0].multiply(3.0)  # channel 0 spreads 3x its group-mates
+    img = noise * scale + offset
+    g = layers.group_norm(layers.init_norm(12), img, groups=4).reshape(2, 5, 6, 4, 3)
+    np.testing.assert_allclose(jnp.mean(g, (1, 2, 4)), 0, atol=1e-5)
+    np.testing.assert_allclose(jnp.std(g, (1, 2, 4)), 1, atol=1e-3)
+    # Group 0's variance is (9 + 1 + 1) / 3 of its channels' spreads: channel 0 leaves with
+    # a standard deviation of 3 / sqrt(11 / 3) = 1.57, the other two with 0.52.
+    np.testing.assert_allclose(jnp.std(g[..., 0, 0]), 3 / np.sqrt(11 / 3), rtol=0.1)
+    # The learnt scale and bias apply per channel after the normalisation.
+    p = layers.Norm(jnp.full(12, 2.0), jnp.arange(12.0))
+    g2 = layers.group_norm(p, img, groups=4)
+    np.testing.assert_allclose(g2, 2.0 * g.reshape(2, 5, 6, 12) + jnp.arange(12.0), rtol=1e-5, atol=1e-4)
 
 
 def test_attention_mask_hides_padding():
@@ -67,22 +88,22 @@ def test_convex_upsample_of_a_constant_is_the_constant():
 
 
 def test_tokenizer_gives_every_task_word_its_own_id():
-    words = {w for t in TASKS.values() for v in range(t.n_variations) for w in text.words(t.instruction(v))}
-    vocab = text.task_vocabulary()
-    assert set(vocab) == words and len(vocab) == len(words)
-    tok, mask = text.tokenize(["Push the maroon button, then the blue button", "unheard"], 8, CFG.text_vocab)
+    every = {w for t in TASKS.values() for v in range(t.n_variations) for w in words(t.instruction(v))}
+    vocab = vocabulary()
+    assert set(vocab) == every and len(vocab) == len(every)
+    tok, mask = text.tokenize(["Push the maroon button, then the blue button", "unheard"], 8, CFG.text_vocab, vocab)
     assert tok.shape == (2, 8) and mask[0].sum() == 8 and mask[1].sum() == 1
     assert tok[0, 0] == vocab.index("push") + 2 and tok[0, 1] == tok[0, 5]  # "the" twice, one id
     assert tok[1, 0] == text.UNKNOWN
     with pytest.raises(ValueError, match="text_len=3"):
-        text.tokenize(["push the maroon button"], 3, CFG.text_vocab)
+        text.tokenize(["push the maroon button"], 3, CFG.text_vocab, vocab)
     with pytest.raises(ValueError, match="text_vocab=8"):
-        text.tokenize(["push"], 3, 8)
+        text.tokenize(["push"], 3, 8, vocab)
 
 
 def test_text_encoder_shapes_and_padding_invariance():
     p = text.init_text(KEY, CFG.text_vocab, 8, 32, 1, 2)
-    tok, mask = text.tokenize(["push the red button"], 8, CFG.text_vocab)
+    tok, mask = text.tokenize(["push the red button"], 8, CFG.text_vocab, vocabulary())
     y = text.encode_text(p, jnp.asarray(tok), jnp.asarray(mask), 2)
     assert y.shape == (1, 8, 32)
     tok2 = tok.copy()
@@ -94,7 +115,7 @@ def test_text_encoder_shapes_and_padding_invariance():
 def _inputs(b=2):
     k1, k2 = jax.random.split(KEY)
     views = jax.random.normal(k1, (b, 3, 16, 16, 10))
-    tok, mask = text.tokenize(["push the red button"] * b, CFG.text_len, CFG.text_vocab)
+    tok, mask = text.tokenize(["push the red button"] * b, CFG.text_len, CFG.text_vocab, vocabulary())
     return views, jnp.ones((b, 4)), jnp.asarray(tok), jnp.asarray(mask)
 
 
@@ -121,13 +142,14 @@ def test_mvt_heads_and_policy_shapes():
 
 
 def test_hand_pose_reaches_the_network_only_when_asked():
-    """With net.hand_pose the hand's pose (proprio[:, 4:11]) changes the heatmaps; without it,
+    """With net.hand_pose the hand's pose (schema.PROPRIO's hand_pos and hand_quat) changes the heatmaps; without it,
     RVT-2's four entries are all the network reads. A proprioception without the pose, or of
     the wrong width, is refused by name."""
     views, p4, tok, mask = _inputs()
     pose = jnp.array([[0.3, 0.1, 0.9, 0.0, 1.0, 0.0, 0.0], [0.2, -0.2, 1.0, 0.0, 0.9239, 0.3827, 0.0]])
     p11 = jnp.concatenate([p4, pose], -1)
-    p11b = p11.at[:, 4].add(0.1).at[:, 7:11].set(jnp.array([0.0, 0.0, 1.0, 0.0]))
+    p11b = p11.at[:, PROPRIO["hand_pos"]].add(jnp.array([0.1, 0.0, 0.0]))
+    p11b = p11b.at[:, PROPRIO["hand_quat"]].set(jnp.array([0.0, 0.0, 1.0, 0.0]))
     for hand in (False, True):
         cfg = dataclasses.replace(CFG, hand_pose=hand)
         params = policy.init_policy(KEY, cfg)
@@ -139,7 +161,7 @@ def test_hand_pose_reaches_the_network_only_when_asked():
         assert policy.proprio_input(p11, cfg).shape == (2, cfg.proprio_size)
         moved = float(jnp.max(jnp.abs(heat(p11) - heat(p11b))))
         assert (moved > 1e-4) == hand, moved
-    with pytest.raises(ValueError, match="hand_pose needs proprio"):
+    with pytest.raises(ValueError, match="proprioception has 4 values, the layout has 11"):
         policy.proprio_input(p4, cfg)
     with pytest.raises(ValueError, match="proprio must be"):
         mvt.mvt(params.stage1, views, p4, policy.encode(params, tok, mask, cfg), mask, cfg)

@@ -8,7 +8,7 @@ import pytest
 from mujoco import mjx
 
 from cpjax import geometry as geo
-from cpjax.sim import control, robot, scene
+from cpjax.sim import control, ik, robot, scene
 from cpjax.sim.tasks import base
 
 BLOCK = (f'<body name="block" pos="0.2 0.05 {scene.TABLE_Z + 0.025}"><freejoint/>'
@@ -22,12 +22,12 @@ def world():
 
 @pytest.fixture(scope="module")
 def rb(world):
-    return control.robot_of(world.mjx_model)
+    return robot.robot_of(world.mjx_model)
 
 
 @pytest.fixture(scope="module")
 def ik_fn(rb):
-    return jax.jit(lambda p, q, s: control.ik_best(rb, p, q, s, control.ControlConfig()))
+    return jax.jit(lambda p, q, s: ik.ik_best(rb, p, q, s, control.ControlConfig()))
 
 
 @pytest.fixture(scope="module")
@@ -127,6 +127,9 @@ def test_unreachable_or_nan_pose_fails_cleanly(world, exec_fn, d0, bad):
 
 
 def test_execute_compiles_once(exec_fn, d0):
-    before = exec_fn._cache_size()
+    # The first call compiles the executor (or finds it compiled by an earlier test); another
+    # keypose of the same shapes compiles nothing more.
     exec_fn(d0, base.keypose([0.2, 0.0, 1.0], base.top_down_quat(0.3), 1.0, 1.0))
-    assert exec_fn._cache_size() == before
+    assert exec_fn._cache_size() == 1
+    exec_fn(d0, base.keypose([0.3, 0.1, 0.9], base.top_down_quat(-0.2), 0.0, 0.0))
+    assert exec_fn._cache_size() == 1

@@ -9,11 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cpjax.schema import action_parts, proprio_parts
 from cpjax.sim import control, rollout
+from cpjax.sim.config import SimConfig
 from cpjax.sim.tasks import ALIASES, TASKS, get_task
 from cpjax.sim.tasks.base import free_qpos as base_free_qpos
 
-CFG = rollout.RolloutConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
+CFG = SimConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
 SEEDS = 3
 
 
@@ -95,15 +97,15 @@ def test_expert_succeeds(task_env):
 
 
 def test_proprio_holds_the_hand_at_the_previous_keypose(task_env):
-    """Proprioception's hand pose (rollout.PROPRIO_LAYOUT) before keyframe k is where the
+    """Proprioception's hand pose (schema.PROPRIO) before keyframe k is where the
     executor took the hand, keypose k - 1 (the executor's IK reaches it to well under a
     millimetre and a degree in these demos: 5 mm and 2 degrees leave room for contact)."""
     _, _, _, _, demo = task_env
-    p, a, n = np.asarray(demo.obs.proprio), np.asarray(demo.action), np.asarray(demo.n_keyframes)
-    assert p.shape[-1] == rollout.PROPRIO_SIZE
+    p = proprio_parts(np.asarray(demo.obs.proprio))
+    a, n = action_parts(np.asarray(demo.action)), np.asarray(demo.n_keyframes)
     for e in range(SEEDS):
-        pos = np.linalg.norm(p[e, 1:n[e], 4:7] - a[e, :n[e] - 1, :3], axis=-1)
-        cos_half = np.abs(np.sum(p[e, 1:n[e], 7:11] * a[e, :n[e] - 1, 3:7], -1))
+        pos = np.linalg.norm(p.hand_pos[e, 1:n[e]] - a.translation[e, :n[e] - 1], axis=-1)
+        cos_half = np.abs(np.sum(p.hand_quat[e, 1:n[e]] * a.quat[e, :n[e] - 1], -1))
         deg = np.degrees(2 * np.arccos(np.clip(cos_half, 0.0, 1.0)))
         assert (pos < 5e-3).all() and (deg < 2.0).all(), (e, pos, deg)
 

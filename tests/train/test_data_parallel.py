@@ -22,10 +22,13 @@ from cpjax._cache import enable_compile_cache
 enable_compile_cache()  # as the tests' own process: a second run starts from the cache
 import test_train as t
 from cpjax.train import data, evaluate
-from cpjax.train.step import init_state, make_mesh, make_train_step, replicate
+from cpjax.sim.tasks import vocabulary
+from cpjax.train.distributed import make_mesh, replicate
+from cpjax.train.state import init_state
+from cpjax.train.step import make_train_step
 cfg = t.tiny_config(batch=8)
 path = t.write_demos(sys.argv[2])
-samples, index = data.load_samples(path, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+samples, index = data.load_samples(path, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, vocabulary())
 out = {"devices": jax.device_count(), "train": {}, "eval": {}}
 for n in (1, 2, 4, 8):
     mesh = make_mesh(jax.devices()[:n])
@@ -50,7 +53,7 @@ import json, sys
 import jax, numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 from cpjax.train import distributed
-from cpjax.train.step import make_mesh, replicate
+from cpjax.train.distributed import make_mesh, replicate
 distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))
 mesh = make_mesh()  # every device of both processes
 x = distributed.global_array(np.arange(1, jax.device_count() + 1, dtype=np.float32), NamedSharding(mesh, P("data")))

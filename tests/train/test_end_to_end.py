@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from cpjax.train.__main__ import EXIT_BAD_INPUT, main
+from cpjax.errors import EXIT_BAD_INPUT
+from cpjax.train.__main__ import main
 from cpjax.train.evaluate import main as eval_main
 
 # The default command, `python -m cpjax.train` (cpu_tiny: 32 push_buttons demos to train on and
@@ -90,12 +91,11 @@ def test_an_episode_scores_the_same_wherever_it_sits_in_the_sweep(run):
     import dataclasses
 
     from cpjax.train import checkpoint
-    from cpjax.train.__main__ import config_from_checkpoint
     from cpjax.train.evaluate import evaluate
-    from cpjax.train.step import init_state
+    from cpjax.train.state import init_state
 
     _, _, base, _ = run
-    cfg = config_from_checkpoint(base / "run" / "checkpoint")
+    cfg = checkpoint.config_of(base / "run" / "checkpoint")
     params = checkpoint.restore(base / "run" / "checkpoint", init_state(cfg), cfg, only="net.").params
     first, _ = evaluate(params, cfg, ("push_buttons",), 5, 2)
     shifted = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1000))
@@ -147,7 +147,7 @@ def test_evaluate_bad_checkpoint_is_one_line(tmp_path, capsys):
 def test_a_failed_precompile_is_one_line_and_leaves_the_compile_to_evaluate(capsys):
     import concurrent.futures as cf
 
-    from cpjax.train.__main__ import _joined
+    from cpjax.train.pipeline import _joined
 
     failed = cf.Future()
     failed.set_exception(MemoryError("out of host memory"))

@@ -15,12 +15,17 @@ import pytest
 
 from cpjax import config as cfgmod
 from cpjax import geometry as geo
-from cpjax.sim import dataset
 from cpjax.nets import policy
-from cpjax.train import checkpoint, data, loop, validate
-from cpjax.train.step import init_state, make_mesh, make_train_step, prepare_one, replicate
+from cpjax.schema import PROPRIO, Observation, Sample
+from cpjax.sim import dataset
+from cpjax.sim.tasks import vocabulary
+from cpjax.train import checkpoint, data, inputs, loop, validate
+from cpjax.train.distributed import make_mesh, replicate
+from cpjax.train.state import init_state
+from cpjax.train.step import loss_fn, make_train_step, prepare_one
 
 HW = 16
+VOCAB = vocabulary()
 
 
 def tiny_config(**train):
@@ -48,7 +53,7 @@ def _episode(rng, n_kf=3, k=4):
     act[:, :3] = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (k, 3))
     act[:, 3:7] = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (k, 3)))))
     act[:, 7] = rng.integers(0, 2, k)
-    # Proprioception as rollout.PROPRIO_LAYOUT: gripper and fingers, index, then the hand at
+    # Proprioception as schema.PROPRIO: gripper and fingers, index, then the hand at
     # the previous keypose (the first at a fixed home pose), as a real demo records it.
     hand = np.concatenate([[[0.25, 0.0, 1.45, 0.0, 1.0, 0.0, 0.0]], act[:-1, :7]])
     proprio = np.concatenate([rng.uniform(0, 1, (k, 4)), hand], -1).astype(np.float32)
@@ -82,7 +87,7 @@ def demos(tmp_path_factory):
 def compiled(demos):
     """One compiled step shared by the tests, and the device-resident data."""
     cfg = tiny_config()
-    samples, index = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    samples, index = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, VOCAB)
     mesh = make_mesh()
     state = init_state(cfg)
     step = make_train_step(cfg, mesh, state.params)
@@ -90,9 +95,9 @@ def compiled(demos):
 
 
 def test_samples_drop_padding_keyframes_and_group_by_task(demos):
-    samples, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024)
+    samples, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024, VOCAB)
     # 2 tasks x 2 episodes x 3 real keyframes (the 4th is padding).
-    assert samples.rgb.shape == (12, 4, HW, HW, 3) and samples.tokens.shape == (12, 16)
+    assert samples.obs.rgb.shape == (12, 4, HW, HW, 3) and samples.tokens.shape == (12, 16)
     np.testing.assert_array_equal(index.starts, [0, 6])
     np.testing.assert_array_equal(index.counts, [6, 6])
     np.testing.assert_array_equal(samples.task, [0] * 6 + [1] * 6)
@@ -134,7 +139,7 @@ def test_demo_key_names_the_simulator_code(monkeypatch):
 
 def test_prepared_views_and_targets(demos):
     cfg = tiny_config()
-    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, VOCAB)
     s = jax.tree.map(lambda x: jnp.asarray(x[0]), samples)
     p = prepare_one(jax.random.PRNGKey(1), s, cfg, train=False)
     assert p.views1.shape == p.views2.shape == (3, 16, 16, 10)
@@ -152,26 +157,56 @@ def test_augmented_hand_pose_keeps_a_kept_orientation(demos):
     rotation target fall in the same bins, for every draw."""
     cfg = tiny_config(aug_yaw=45.0, fold_yaw=True)
     cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net, hand_pose=True))
-    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab)
+    samples, _ = data.load_samples(demos, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, VOCAB)
     s = jax.tree.map(lambda x: jnp.asarray(x[-1]), samples)  # a stack_blocks sample
     assert int(s.task) == 1
-    s = s._replace(proprio=s.proprio.at[7:11].set(s.action[3:7]))
+    s = s._replace(obs=s.obs._replace(proprio=s.obs.proprio.at[PROPRIO["hand_quat"]].set(s.action[3:7])))
     preps = jax.vmap(lambda k: prepare_one(k, s, cfg))(jax.random.split(jax.random.PRNGKey(3), 32))
-    hand_bins = geo.quat_to_euler_bins(preps.proprio[:, 7:11], cfg.net.rot_bins)
+    hand_bins = geo.quat_to_euler_bins(preps.proprio[:, PROPRIO["hand_quat"]], cfg.net.rot_bins)
     np.testing.assert_array_equal(hand_bins, preps.rot_bins)
     assert len(np.unique(np.asarray(preps.rot_bins[:, 2]))) > 4  # the draws turned the scene
 
 
 def test_train_step_compiles_once_and_lowers_the_loss(compiled):
+    """Eight steps on the twelve synthetic samples lower the action loss on all of them,
+    measured the same way before and after (no augmentation, no stage-2 noise, the whole set:
+    the step's own metrics are of random batches and augmented scenes, which do not compare),
+    and the step compiled once."""
     cfg, step, samples, index = compiled
     state = replicate(init_state(cfg), make_mesh())
-    losses = []
-    for _ in range(3):
+    prep = jax.vmap(lambda s: prepare_one(jax.random.PRNGKey(0), s, cfg, train=False))(samples)
+    full_loss = jax.jit(lambda p: loss_fn(p, samples, prep, cfg)[0])
+    before = float(full_loss(state.params))
+    for _ in range(8):
         state, m = step(state, samples, index)
-        losses.append(float(m["total"]))
         assert bool(m["finite"])
-    assert step._cache_size() == 1
-    assert int(state.step) == 3 and all(np.isfinite(losses))
+    after = float(full_loss(state.params))
+    assert step._cache_size() == 1 and int(state.step) == 8
+    assert np.isfinite(before) and after < before - 0.01, (before, after)
+
+
+def test_views_are_the_same_for_training_and_inference(compiled):
+    """A sample's views, bit for bit, through the train step's preparation without
+    augmentation and through the inference path (`inputs.infer`, what evaluation sweeps and
+    validation run): the policy is fed the views `inputs.infer` built, captured here."""
+    cfg, _, samples, _ = compiled
+    batch = jax.tree.map(lambda x: jnp.asarray(x[:4]), samples)
+    prep = jax.vmap(lambda s: prepare_one(jax.random.PRNGKey(0), s, cfg, train=False))(batch)
+    seen = {}
+
+    def capture(params, views, proprio, tokens, mask, net):
+        seen["views"], seen["proprio"] = views, proprio
+        return policy.Inference(jnp.zeros((4, 9)), jnp.zeros((4, 3)))
+
+    real = policy.infer
+    policy.infer = capture
+    try:
+        inputs.infer(None, batch.obs, batch.tokens, batch.token_mask, cfg)
+    finally:
+        policy.infer = real
+    np.testing.assert_array_equal(np.asarray(seen["views"].images), np.asarray(prep.views1))
+    np.testing.assert_array_equal(np.asarray(seen["proprio"]), np.asarray(prep.proprio))
+    assert int(jnp.sum(prep.views1[..., 6] >= 0)) > 200  # the views hold the scene, not a blank
 
 
 def _leaves_equal(a, b):
@@ -218,8 +253,6 @@ def test_checkpoint_predating_a_field_reads_as_the_code_before_it(compiled, tmp_
     network still evaluates (net.* fields only). Before net.hand_pose, the network read no hand
     pose: such a checkpoint resumes and evaluates as one made with hand_pose off. A field
     missing from the checkpoint and not listed matches no config."""
-    from cpjax.train.__main__ import config_from_checkpoint
-
     cfg, *_ = compiled
     assert cfg.train.fold_yaw and not cfg.net.hand_pose
     checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
@@ -228,7 +261,7 @@ def test_checkpoint_predating_a_field_reads_as_the_code_before_it(compiled, tmp_
         checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg)
     params = checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg, only="net.").params
     assert _leaves_equal(params, init_state(cfg).params)
-    back = config_from_checkpoint(tmp_path / "ck")
+    back = checkpoint.config_of(tmp_path / "ck")
     assert back.net == cfg.net and not back.train.fold_yaw
 
     unfolded = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, fold_yaw=False))
@@ -273,7 +306,7 @@ def test_training_on_more_demos_than_the_dataset_holds_is_refused(demos, tmp_pat
 def test_non_finite_demos_are_refused(tmp_path):
     bad = write_demos(tmp_path / "nan", nan=True)
     with pytest.raises(data.DataError, match="non-finite values in 'action'"):
-        data.load_samples(bad, ("push_buttons", "stack_blocks"), 16, 1024)
+        data.load_samples(bad, ("push_buttons", "stack_blocks"), 16, 1024, VOCAB)
 
 
 def test_corrupt_or_missing_demos_are_named(demos, tmp_path):
@@ -284,19 +317,19 @@ def test_corrupt_or_missing_demos_are_named(demos, tmp_path):
     shard = next((broken / "stack_blocks").glob("*.npz"))
     shard.write_bytes(shard.read_bytes()[:-10])
     with pytest.raises(data.DataError, match="stack_blocks"):
-        data.load_samples(broken, ("push_buttons", "stack_blocks"), 16, 1024)
+        data.load_samples(broken, ("push_buttons", "stack_blocks"), 16, 1024, VOCAB)
     with pytest.raises(data.DataError, match="open_drawer"):
-        data.load_samples(demos, ("open_drawer",), 16, 1024)
+        data.load_samples(demos, ("open_drawer",), 16, 1024, VOCAB)
 
 
 def test_samples_take_a_range_of_demos(demos):
     # Demo 1 of each task alone: its 3 real keyframes, the same arrays as in the full load.
-    full, _ = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024)
-    part, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024, episodes=(1, 2))
+    full, _ = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024, VOCAB)
+    part, index = data.load_samples(demos, ("push_buttons", "stack_blocks"), 16, 1024, VOCAB, episodes=(1, 2))
     np.testing.assert_array_equal(index.counts, [3, 3])
     np.testing.assert_array_equal(part.action, full.action[[3, 4, 5, 9, 10, 11]])
     with pytest.raises(data.DataError, match="'push_buttons' has 2 demos, fewer than the 3 asked for"):
-        data.load_samples(demos, ("push_buttons",), 16, 1024, episodes=(0, 3))
+        data.load_samples(demos, ("push_buttons",), 16, 1024, VOCAB, episodes=(0, 3))
 
 
 def test_rotation_error_is_up_to_the_yaw_symmetry():
@@ -313,9 +346,10 @@ def test_rotation_error_is_up_to_the_yaw_symmetry():
 def test_summary_counts_planted_errors(demos):
     # Keyframes 0, 1, 2 of both demos of push_buttons; predictions off by 3 mm, 8 mm and 3 cm
     # along x (stage 1 by 5 cm), the rotation exact, the gripper wrong on keyframe 2 only.
-    samples, _ = data.load_samples(demos, ("push_buttons",), 16, 1024)
-    samples = samples._replace(proprio=samples.proprio.copy())
-    samples.proprio[:, 3] = [0, 1, 2, 0, 1, 2]
+    samples, _ = data.load_samples(demos, ("push_buttons",), 16, 1024, VOCAB)
+    proprio = samples.obs.proprio.copy()
+    proprio[:, PROPRIO["keyframe"]] = np.array([0, 1, 2, 0, 1, 2])[:, None]
+    samples = samples._replace(obs=samples.obs._replace(proprio=proprio))
     act = samples.action.copy()
     off = np.array([0.003, 0.008, 0.03] * 2)
     act[:, 0] += off
@@ -349,8 +383,8 @@ def test_summary_scores_the_nearest_accepted_keypose():
     act = np.zeros((20, 9), np.float32)
     act[:, 0], act[:, 3] = 0.1 * np.arange(20), 1.0
     proprio = np.zeros((20, 11), np.float32)
-    proprio[:, 3] = list(range(8)) + list(range(12))
-    samples = data.Samples(None, None, None, None, proprio, act, None, None, None)
+    proprio[:, PROPRIO["keyframe"]] = np.array(list(range(8)) + list(range(12)))[:, None]
+    samples = Sample(Observation(None, None, None, None, proprio), act, None, None, None)
     pred = act.copy()
     pred[0], pred[8] = act[4], act[16]
     pred[12, 0] += 0.01
@@ -371,7 +405,7 @@ def test_validate_reads_the_held_out_demos(compiled, demos):
     # The untrained tiny policy on demo 1 of each task: 3 keyframes each, every figure finite
     # and in range, and a row a task in the table.
     cfg, *_ = compiled
-    val = validate.validate(init_state(cfg).params, cfg, demos, cfg.train.task_list, first=1, count=1)
+    val = validate.validate(init_state(cfg).params, cfg, demos, cfg.train.task_list, first=1, count=1, vocab=VOCAB)
     assert set(val) == {"push_buttons", "stack_blocks"}
     for r in val.values():
         assert r["samples"] == 3 and r["demos"] == 1

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+
+from cpjax.errors import BadInput
+from cpjax.schema import words
 from cpjax.sim.tasks.base import Task
 from cpjax.sim.tasks.close_jar import CloseJar
 from cpjax.sim.tasks.insert_onto_square_peg import InsertOntoSquarePeg
@@ -38,12 +42,39 @@ ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_
            "stack cups": "stack_cups", "sweep to dustpan": "sweep_to_dustpan_of_size"}
 
 
+class UnknownTask(BadInput):
+    """A task name that is not registered (or no task at all)."""
+
+
 def get_task(name: str) -> Task:
-    """The task registered under `name` (or a paper alias); ValueError listing the known ones."""
+    """The task registered under `name` (or a paper alias); UnknownTask listing the known ones."""
     key = ALIASES.get(name.strip().lower().replace("-", " "), name.strip())
     if key not in TASKS:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
+        raise UnknownTask(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
     return TASKS[key]
 
 
-__all__ = ["Task", "TASKS", "ALIASES", "get_task"]
+def get_tasks(names: str) -> list[Task]:
+    """The tasks of a comma-separated list ("all": every registered task); UnknownTask for
+    an unknown name or an empty list."""
+    if names.strip() == "all":
+        return list(TASKS.values())
+    tasks = [get_task(n) for n in names.split(",") if n.strip()]
+    if not tasks:
+        raise UnknownTask("no task given: name at least one task")
+    return tasks
+
+
+@functools.lru_cache(maxsize=1)
+def vocabulary() -> tuple[str, ...]:
+    """The words of every registered task's instructions (all variations), first appearance
+    first, tasks in registration order: registering a task only appends words."""
+    seen: dict[str, None] = {}
+    for task in TASKS.values():
+        for v in range(task.n_variations):
+            for w in words(task.instruction(v)):
+                seen.setdefault(w, None)
+    return tuple(seen)
+
+
+__all__ = ["Task", "TASKS", "ALIASES", "UnknownTask", "get_task", "get_tasks", "vocabulary"]

@@ -38,7 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cpjax.sim import control, robot, scene
+from cpjax.sim import control, ik, robot, scene
 from cpjax.sim.tasks import base
 
 N_TARGETS = 4
@@ -200,12 +200,12 @@ class ReachAndDrag(base.Task):
                                jnp.repeat(s1, 6, 0), jnp.repeat(e1, 6, 0), jnp.tile(s2, (6, 1)), jnp.tile(e2, (6, 1))))
         plans = [jnp.concatenate(x) for x in zip(*plans)]
         # The reach box is a rough guide; check the drag's four poses with the executor's IK.
-        rb = control.robot_of(world.mjx_model)
+        rb = robot.robot_of(world.mjx_model)
         home = jnp.asarray(robot.Q_HOME)
         z = scene.TABLE_Z + STICK_Z
 
         def unreachable(p, h):
-            good = control.ik_best(rb, jnp.append(p, z), base.top_down_quat(h), home, control.ControlConfig())[3]
+            good = ik.ik_best(rb, jnp.append(p, z), base.top_down_quat(h), home, control.ControlConfig())[3]
             return jnp.where(good, 0.0, 10.0)
 
         bad = jax.vmap(lambda a, b, c, d_, h1_, h2_: unreachable(a, h1_) + unreachable(b, h1_) + unreachable(c, h2_)

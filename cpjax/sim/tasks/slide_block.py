@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax.sim import control, scene
+from cpjax.sim import ik, robot, scene
 from cpjax.sim.tasks import base
 
 TARGETS = (("green", (0.0, 0.6, 0.1)), ("blue", (0.05, 0.2, 0.9)), ("pink", (1.0, 0.55, 0.75)),
@@ -102,8 +102,8 @@ def push_path(origin: jax.Array, yaw: jax.Array, variation: jax.Array):
 
 
 def path_reachable(world, origin: jax.Array, yaw: jax.Array, variation: jax.Array) -> jax.Array:
-    """bool: the executor's IK reaches every keypose of `push_path` (`control.reaches`)."""
-    return control.reaches(control.robot_of(world.mjx_model), push_path(origin, yaw, variation)[0])
+    """bool: the executor's IK reaches every keypose of `push_path` (`ik.reaches`)."""
+    return ik.reaches(robot.robot_of(world.mjx_model), push_path(origin, yaw, variation)[0])
 
 
 class SlideBlockToColorTarget(base.Task):

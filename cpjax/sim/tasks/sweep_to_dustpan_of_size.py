@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cpjax.sim import control, robot, scene
+from cpjax.sim import control, ik, robot, scene
 from cpjax.sim.tasks import base
 
 OPTIONS = ("tall", "short")
@@ -170,10 +170,10 @@ class SweepToDustpanOfSize(base.Task):
         end = goal + PAST * u - face * u
         ang = jnp.arctan2(u[1], u[0])
         z = scene.TABLE_Z + SWEEP_Z
-        rb = control.robot_of(world.mjx_model)
+        rb = robot.robot_of(world.mjx_model)
 
         def unreachable(p, h):
-            good = control.ik_best(rb, p, base.top_down_quat(h), jnp.asarray(robot.Q_HOME), control.ControlConfig())[3]
+            good = ik.ik_best(rb, p, base.top_down_quat(h), jnp.asarray(robot.Q_HOME), control.ControlConfig())[3]
             return jnp.where(good, 0.0, 10.0)
 
         best = None

@@ -19,7 +19,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from cpjax import geometry as geo
-from cpjax.sim import camera, robot, scene
+from cpjax.sim import raycast, robot, scene
 
 SIZE = 48  # small images keep the Python mj_ray loop (4 * 48 * 48 rays a state) quick
 NC = scene.NO_CONTACT
@@ -85,12 +85,12 @@ def states(world):
 
 @pytest.fixture(scope="module")
 def frames(world, states):
-    return [jax.device_get(camera.render(world, d)) for d in states[1]]
+    return [jax.device_get(raycast.render(world, d)) for d in states[1]]
 
 
 @pytest.fixture(scope="module")
 def shadowed(world, states):
-    return jax.device_get(camera.render(world, states[1][0], shadows=True))
+    return jax.device_get(raycast.render(world, states[1][0], shadows=True))
 
 
 def _mj_ray_frames(world, dc):
@@ -138,7 +138,7 @@ def test_depth_and_seg_match_mj_ray(world, states, frames, k):
 
 def test_all_primitive_types_in_view(world, frames):
     types = {int(world.mj_model.geom_type[g]) for f in frames for g in np.unique(f.seg) if g >= 0}
-    assert set(camera.SUPPORTED_TYPES) <= types, types
+    assert set(raycast.SUPPORTED_TYPES) <= types, types
 
 
 def test_cast_matches_mj_ray_from_anywhere(world, states):
@@ -155,7 +155,7 @@ def test_cast_matches_mj_ray_from_anywhere(world, states):
         ]
     )
     dirs = rng.normal(size=origins.shape) * rng.uniform(0.2, 3.0, (len(origins), 1))
-    dist, gid = jax.jit(lambda o, v: camera.cast(world, d, o, v))(jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32))
+    dist, gid = jax.jit(lambda o, v: raycast.cast(world, d, o, v))(jnp.asarray(origins, jnp.float32), jnp.asarray(dirs, jnp.float32))
     dist, gid = np.asarray(dist), np.asarray(gid)
     group = np.array([1, 1, 1, 0, 0, 0], np.uint8)
     out = np.zeros(1, np.int32)
@@ -179,7 +179,7 @@ def test_plane_is_one_sided_and_finite_where_sized():
     o = (jnp.array([0.5, 0.5, 0.5, 0.5]), jnp.zeros(4), jnp.array([1.0, 1.0, -1.0, 1.0]))
     v = (jnp.zeros(4), jnp.zeros(4), jnp.array([-1.0, -1.0, 1.0, -2.0]))
     s = (jnp.array([0.0, 0.4, 0.0, 0.6]), jnp.array([0.0, 0.4, 0.0, 0.6]), jnp.zeros(4))
-    t = np.asarray(camera._hit_plane(o, v, s))
+    t = np.asarray(raycast._hit_plane(o, v, s))
     np.testing.assert_allclose(t, [1.0, np.inf, np.inf, 0.5])
 
 
@@ -203,7 +203,7 @@ def test_projection_hits_the_sphere(world, states, frames):
 
 def test_camera_poses_follow_opencv(world, states):
     dc, d = states[0][0], states[1][0]
-    k, c2w = camera.camera_poses(world, d)
+    k, c2w = raycast.camera_poses(world, d)
     assert k.shape == (4, 3, 3) and c2w.shape == (4, 4, 4)
     for c, cam in enumerate(world.cam_ids):
         r = np.asarray(c2w[c, :3, :3])
@@ -266,30 +266,30 @@ def test_checker_texture_on_table(world, frames):
     table = f.seg[0] == world.geom("table")
     red = f.rgb[0][table][:, 0].astype(float)
     hi, lo = np.percentile(red, 90), np.percentile(red, 10)
-    assert lo < hi * (1 - (1 - camera.CHECKER_DARK) / 2)
+    assert lo < hi * (1 - (1 - raycast.CHECKER_DARK) / 2)
 
 
 def test_colour_override_and_camera_subset(world, states, frames):
     """geom_rgba swaps colours with no recompilation; cams=(3,) equals the 4-camera render's
     wrist frame; vmap over two environments equals per-environment renders."""
     d0, d1 = states[1][:2]
-    rgba = jnp.asarray(camera._static(world).rgba)
+    rgba = jnp.asarray(raycast._static(world).rgba)
     box = world.geom("box")
-    n_compiled = camera.render._cache_size()
-    red = jax.device_get(camera.render(world, d0, rgba.at[box].set(jnp.array([1.0, 0.0, 0.0, 1.0]))))
-    blue = jax.device_get(camera.render(world, d0, rgba.at[box].set(jnp.array([0.0, 0.0, 1.0, 1.0]))))
-    assert camera.render._cache_size() == n_compiled + 1  # one compile for "with geom_rgba"
+    n_compiled = raycast.render._cache_size()
+    red = jax.device_get(raycast.render(world, d0, rgba.at[box].set(jnp.array([1.0, 0.0, 0.0, 1.0]))))
+    blue = jax.device_get(raycast.render(world, d0, rgba.at[box].set(jnp.array([0.0, 0.0, 1.0, 1.0]))))
+    assert raycast.render._cache_size() == n_compiled + 1  # one compile for "with geom_rgba"
     mask = red.seg == box
     assert mask.sum() > 10
     assert np.all(red.rgb[mask][:, 0] >= red.rgb[mask][:, 2]) and np.all(blue.rgb[mask][:, 2] >= blue.rgb[mask][:, 0])
     np.testing.assert_array_equal(red.rgb[~mask], blue.rgb[~mask])
 
-    wrist = jax.device_get(camera.render_wrist(world, d1))
+    wrist = jax.device_get(raycast.render_wrist(world, d1))
     assert wrist.rgb.shape == (1, SIZE, SIZE, 3)
     np.testing.assert_array_equal(wrist.seg[0], frames[1].seg[3])
     np.testing.assert_allclose(wrist.depth[0], frames[1].depth[3], atol=1e-6)
 
     batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), d0, d1)
-    both = jax.device_get(jax.jit(jax.vmap(lambda d: camera.render(world, d, cams=camera.WRIST, tile_rows=8)))(batch))
+    both = jax.device_get(jax.jit(jax.vmap(lambda d: raycast.render(world, d, cams=raycast.WRIST, tile_rows=8)))(batch))
     np.testing.assert_array_equal(both.seg[1, 0], frames[1].seg[3])
     np.testing.assert_allclose(both.depth[0, 0], frames[0].depth[3], atol=1e-5)

@@ -26,7 +26,7 @@ taken in MuJoCo's "fixed" mode (pose from the light's body); spot cones and atte
 
 Measured on this repo's 2-core CPU (jax 0.10.2, one environment, 4 cameras at 128x128, default
 tile): 20 ms a render for the empty tabletop with the arm (18 visible geoms), 27 ms for the
-test world of tests/sim/test_camera.py (26 geoms); with shadows 34 ms and 55-70 ms.
+test world of tests/sim/test_raycast.py (26 geoms); with shadows 34 ms and 55-70 ms.
 """
 
 from __future__ import annotations
@@ -222,12 +222,20 @@ def _side_roots(o, v, r):
     return t0, t1, ok, a2, b2, cz
 
 
+def _side_hit(o, v, r, h):
+    """The nearest hit of the side of a radius-r cylinder about z within |z| <= h (inf if
+    none), and `_side_roots`'s a2, b2, cz for the caps."""
+    oz, vz = o[2], v[2]
+    t0, t1, ok, a2, b2, cz = _side_roots(o, v, r)
+    best = jnp.minimum(_valid(t0, ok & (jnp.abs(oz + t0 * vz) <= h)), _valid(t1, ok & (jnp.abs(oz + t1 * vz) <= h)))
+    return best, a2, b2, cz
+
+
 def _hit_capsule(o, v, s):
     ox, oy, oz = o
     vx, vy, vz = v
     r, h = s[0], s[1]
-    t0, t1, ok, a2, b2, cz = _side_roots(o, v, r)
-    best = jnp.minimum(_valid(t0, ok & (jnp.abs(oz + t0 * vz) <= h)), _valid(t1, ok & (jnp.abs(oz + t1 * vz) <= h)))
+    best, a2, b2, cz = _side_hit(o, v, r, h)
     a = a2 + vz * vz
     for sign in (1.0, -1.0):  # hemispherical caps centred at z = +-h
         ozc = oz - sign * h
@@ -242,8 +250,7 @@ def _hit_cylinder(o, v, s):
     ox, oy, oz = o
     vx, vy, vz = v
     r, h = s[0], s[1]
-    t0, t1, ok, _, _, _ = _side_roots(o, v, r)
-    best = jnp.minimum(_valid(t0, ok & (jnp.abs(oz + t0 * vz) <= h)), _valid(t1, ok & (jnp.abs(oz + t1 * vz) <= h)))
+    best = _side_hit(o, v, r, h)[0]
     moving = jnp.abs(vz) > _TINY
     inv_vz = 1.0 / jnp.where(moving, vz, 1.0)
     for sign in (1.0, -1.0):  # flat caps z = +-h
