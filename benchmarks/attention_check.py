@@ -29,7 +29,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cpjax import config as cfgmod  # noqa: E402
+from cpjax import schema  # noqa: E402
 from cpjax.nets import policy, text  # noqa: E402
+from cpjax.sim.tasks import vocabulary  # noqa: E402
 
 INSTRUCTIONS = ("push the maroon button, then the green button, then the navy button", "push the red button",
                 "slide the block to pink target", "stack 2 red blocks")
@@ -40,9 +42,10 @@ def inputs(net, batch: int, key):
     s = net.image_size
     views1 = jax.random.uniform(k1, (batch, policy.N_VIEWS, s, s, 10), minval=-1.0, maxval=1.0)
     views2 = jax.random.uniform(k2, (batch, policy.N_VIEWS, s, s, 10), minval=-1.0, maxval=1.0)
-    proprio = jax.random.uniform(k3, (batch, 11)).at[:, 7:11].set(jnp.array([0.0, 1.0, 0.0, 0.0]))  # rollout.PROPRIO_LAYOUT
+    proprio = jax.random.uniform(k3, (batch, schema.PROPRIO_SIZE)).at[:, schema.PROPRIO["hand_quat"]].set(
+        jnp.array([0.0, 1.0, 0.0, 0.0]))
     tok, mask = text.tokenize([INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(batch)], net.text_len,
-                              net.text_vocab)
+                              net.text_vocab, vocabulary())
     uv2 = jax.random.uniform(k4, (batch, policy.N_VIEWS, 2), minval=0.0, maxval=s - 1.0)
     rot = jnp.zeros((batch, 3), jnp.int32)
     return views1, views2, proprio, jnp.asarray(tok), jnp.asarray(mask), uv2, rot

@@ -32,7 +32,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
-from cpjax.sim import control, rollout  # noqa: E402
+from cpjax.sim import control, robot, rollout  # noqa: E402
 from cpjax.sim.tasks import base, get_task  # noqa: E402
 
 
@@ -65,7 +65,7 @@ def measure(task: base.Task, episodes: int, every: int) -> dict:
             out.append(jnp.sum(gap < 0))
         return jnp.stack(out + [jnp.sum(d._impl.contact.dist < 0)])
 
-    rb = control.robot_of(world.mjx_model)
+    rb = robot.robot_of(world.mjx_model)
 
     @jax.jit
     def episode(key, variation):

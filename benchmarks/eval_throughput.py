@@ -32,6 +32,7 @@ import jax  # noqa: E402
 from cpjax import config as cfgmod  # noqa: E402
 from cpjax._cache import enable_compile_cache  # noqa: E402
 from cpjax.nets import policy  # noqa: E402
+from cpjax.sim.tasks import get_tasks  # noqa: E402
 from cpjax.train import evaluate as ev  # noqa: E402
 
 
@@ -46,25 +47,28 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     enable_compile_cache()  # a carried cache (benchmarks/device_run.sh keepcache) skips XLA's compile
+    vocab = ()  # the policy's instruction vocabulary; empty: this code's (`sim.tasks.vocabulary()`)
     if args.ckpt:
-        from cpjax.train.__main__ import config_from_checkpoint
         from cpjax.train import checkpoint
-        from cpjax.train.step import init_state
+        from cpjax.train.loop import CKPT_NAME
+        from cpjax.train.state import init_state
 
-        cfg = config_from_checkpoint(Path(args.ckpt))
-        params = checkpoint.restore(args.ckpt, init_state(cfg), cfg, only="net.").params
+        ckpt = Path(args.ckpt)
+        if (ckpt / CKPT_NAME / "meta.json").exists():  # a run directory
+            ckpt = ckpt / CKPT_NAME
+        cfg = checkpoint.config_of(ckpt)
+        params = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.").params
+        vocab = checkpoint.read_vocab(ckpt)
     else:
         cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
         params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
-    from cpjax.sim.__main__ import _tasks  # the generate command's --tasks rule ("all", aliases)
-
-    tasks = tuple(t.name for t in _tasks(args.tasks))
+    tasks = tuple(t.name for t in get_tasks(args.tasks))  # "all" or a comma list (aliases too)
     res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
            "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
            "full_length": not args.ckpt, "tasks": {}}
     full = not args.ckpt
     t0 = time.perf_counter()
-    r, _ = ev.evaluate(params, cfg, tasks, args.episodes, args.seeds, full_length=full)
+    r, _ = ev.evaluate(params, cfg, tasks, args.episodes, args.seeds, full_length=full, vocab=vocab)
     wall = time.perf_counter() - t0
     n = args.episodes * args.seeds
     total_s = sum(r[name]["seconds"] for name in tasks)

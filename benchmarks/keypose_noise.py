@@ -31,10 +31,12 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from cpjax.config import CORE_TASKS  # noqa: E402
+from cpjax.schema import ACTION  # noqa: E402
 from cpjax.sim import rollout  # noqa: E402
+from cpjax.sim.config import SimConfig  # noqa: E402
 from cpjax.sim.tasks import get_task  # noqa: E402
 
-CFG = rollout.RolloutConfig(render=False, record_wrist=False)
+CFG = SimConfig(render=False, record_wrist=False)
 
 
 def noisy_expert(world, task, axes: str = "xyz"):
@@ -48,7 +50,7 @@ def noisy_expert(world, task, axes: str = "xyz"):
         st = rollout.reset(world, task, k_ep, variation)
         keyframes, n = task.expert(world, st.d, st.ep)
         noise = sigma * mask * jax.random.normal(k_noise, (keyframes.shape[0], 3))
-        noisy = keyframes.at[:, :3].add(noise.at[:, 2].add(dz))
+        noisy = keyframes.at[:, ACTION["translation"]].add(noise.at[:, 2].add(dz))
         # The padding rows after the expert's n keyframes repeat its last one (a no-op move):
         # they repeat the last noisy one, so no extra moves are made.
         valid = jnp.arange(keyframes.shape[0]) < n

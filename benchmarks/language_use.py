@@ -53,26 +53,30 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="JSON file (default: RUN/language_use.json)")
     args = p.parse_args(argv)
 
+    from cpjax import schema
+    from cpjax.sim.tasks import vocabulary
     from cpjax.train import checkpoint, data, loop, validate
-    from cpjax.train.__main__ import config_from_checkpoint
-    from cpjax.train.step import init_state
+    from cpjax.train.state import init_state
 
     ckpt = Path(args.ckpt)
     if (ckpt / loop.CKPT_NAME / "meta.json").exists():
         ckpt = ckpt / loop.CKPT_NAME
-    cfg = config_from_checkpoint(ckpt)
+    cfg = checkpoint.config_of(ckpt)
     state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
+    vocab = checkpoint.read_vocab(ckpt) or vocabulary()  # the words its ids were learnt for (older: today's)
     tasks = tuple(args.tasks.split(",")) if args.tasks else cfg.train.task_list
     first, count = cfg.train.episodes, cfg.train.val_episodes
     if count < 2:
         sys.exit(f"error: the run holds out {count} demos a task (train.val_episodes); at least 2 are needed")
     result = {}
     for task in tasks:
-        s, _ = data.load_samples(args.data, (task,), cfg.net.text_len, cfg.net.text_vocab, episodes=(first, first + count))
-        k = np.asarray(s.proprio)[:, 3].round().astype(int)
+        s, _ = data.load_samples(args.data, (task,), cfg.net.text_len, cfg.net.text_vocab, vocab,
+                                 episodes=(first, first + count))
+        k = schema.proprio_parts(np.asarray(s.obs.proprio)).keyframe[:, 0].round().astype(int)
         own = validate.predict(state.params, s, cfg)
         other = validate.predict(state.params, s._replace(tokens=swapped_tokens(np.asarray(s.tokens), k)), cfg)
-        moved = 1000.0 * np.linalg.norm(own.action[:, :3] - other.action[:, :3], axis=-1)
+        moved = 1000.0 * np.linalg.norm(schema.action_parts(own.action).translation
+                                        - schema.action_parts(other.action).translation, axis=-1)
 
         def figures(m):
             return {"samples": int(m.sum()), "moved_mm_median": round(float(np.median(moved[m])), 2),

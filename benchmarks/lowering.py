@@ -28,7 +28,7 @@ def one(task_name: str, config: str) -> dict:
     from cpjax import config as cfgmod
     from cpjax.nets import policy, text
     from cpjax.sim import rollout
-    from cpjax.sim.tasks import get_task
+    from cpjax.sim.tasks import get_task, vocabulary
     from cpjax.train import evaluate as ev
 
     cfg = cfgmod.preset(config)
@@ -37,10 +37,10 @@ def one(task_name: str, config: str) -> dict:
     e = 8
     keys, var = jax.random.split(jax.random.PRNGKey(0), e), jnp.zeros(e, jnp.int32)
     t0 = time.perf_counter()
-    rollout.demo_fn(world, task, rollout.RolloutConfig(control=cfg.sim.control)).lower(keys, var)
+    rollout.demo_fn(world, task, cfg.sim).lower(keys, var)
     t1 = time.perf_counter()
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
-    tok, mask = text.tokenize([task.instruction(0)] * e, cfg.net.text_len, cfg.net.text_vocab)
+    tok, mask = text.tokenize([task.instruction(0)] * e, cfg.net.text_len, cfg.net.text_vocab, vocabulary())
     t2 = time.perf_counter()
     traced = ev.eval_fn(world, task, cfg).trace(params, keys, var, jnp.asarray(tok), jnp.asarray(mask))
     t3 = time.perf_counter()

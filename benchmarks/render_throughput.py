@@ -36,6 +36,7 @@ from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import geometry as geo  # noqa: E402
 from cpjax import render as rd  # noqa: E402
 from cpjax.render.heatmap import TOP_K  # noqa: E402
+from cpjax.schema import CAMERA_NAMES  # noqa: E402
 from cpjax.sim import scene  # noqa: E402
 
 TARGET_SAMPLES_PER_S = 10_000
@@ -44,9 +45,9 @@ TARGET_SAMPLES_PER_S = 10_000
 def _cameras(res: int):
     """K [4, 3, 3] and cam2world [4, 4, 4] of the simulator's four cameras (wrist: a fixed pose
     above the table, looking down)."""
-    c2w = [geo.look_at(*scene.STATIC_CAMERAS[n][:2]) for n in scene.CAMERA_NAMES[:3]]
+    c2w = [geo.look_at(*scene.STATIC_CAMERAS[n][:2]) for n in CAMERA_NAMES[:3]]
     c2w.append(geo.look_at((0.25, 0.05, 1.2), (0.3, 0.0, 0.75), up=(1.0, 0.0, 0.0)))
-    fovs = [scene.STATIC_CAMERAS[n][2] for n in scene.CAMERA_NAMES[:3]] + [scene.WRIST_FOVY]
+    fovs = [scene.STATIC_CAMERAS[n][2] for n in CAMERA_NAMES[:3]] + [scene.WRIST_FOVY]
     return np.stack([geo.intrinsics(f, res, res) for f in fovs]), np.stack(c2w)
 
 

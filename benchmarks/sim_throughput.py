@@ -33,8 +33,8 @@ import numpy as np  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
 from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
-from cpjax import config as cfgmod  # noqa: E402
-from cpjax.sim import camera, control, generate, rollout  # noqa: E402
+from cpjax.sim import generate, grasp, raycast, robot, rollout  # noqa: E402
+from cpjax.sim.config import SimConfig  # noqa: E402
 from cpjax.sim.tasks import get_task  # noqa: E402
 
 
@@ -43,7 +43,7 @@ def _batch(tree, b):
 
 
 def physics(world, task, batches, n_steps, results, save, label=None):
-    rb = control.robot_of(world.mjx_model)
+    rb = robot.robot_of(world.mjx_model)
     slots = int(collision_driver.make_condim(world.mj_model).shape[0])
     st = jax.jit(lambda k: rollout.reset(world, task, k, jnp.int32(0)))(jax.random.PRNGKey(0))
 
@@ -51,7 +51,7 @@ def physics(world, task, batches, n_steps, results, save, label=None):
         m = world.mjx_model.replace(body_pos=body_pos)
 
         def body(d, _):
-            return control.physics_step(m, d, rb), None
+            return grasp.physics_step(m, d, rb), None
 
         return jax.lax.scan(body, d, None, length=n_steps)[0]
 
@@ -71,7 +71,7 @@ def physics(world, task, batches, n_steps, results, save, label=None):
 
 def cameras(world, task, batches, results, save):
     st = jax.jit(lambda k: rollout.reset(world, task, k, jnp.int32(0)))(jax.random.PRNGKey(0))
-    fn = jax.jit(jax.vmap(lambda d, rgba: camera.render(world, d, rgba)[:2]))
+    fn = jax.jit(jax.vmap(lambda d, rgba: raycast.render(world, d, rgba)[:2]))
     out = results.setdefault("camera", [])
     for b in batches:
         try:
@@ -85,11 +85,11 @@ def cameras(world, task, batches, results, save):
 
 
 def demos(tasks, batch, results, save):
-    sim = cfgmod.SimConfig(batch=batch)
+    sim = SimConfig(batch=batch)
     out = results.setdefault("demos", [])
     for task in tasks:
         world = task.world(sim.scene)
-        fn = rollout.demo_fn(world, task, generate.rollout_config(sim))
+        fn = rollout.demo_fn(world, task, sim)
         keys, variations = generate.episode_keys(0, task, 0, batch)
         try:
             first, t = timed(fn, keys, variations, reps=2)
@@ -148,7 +148,7 @@ def _c_worker(args):
 def mujoco_c(world, task, results, save, pool_sizes=(1, 16), demos_per_proc=4):
     import mujoco
 
-    sim = cfgmod.SimConfig()
+    sim = SimConfig()
     k, tsteps = task.max_keyframes, sim.control.total_steps
     wrist = tsteps // sim.control.record_every
     out = results.setdefault("mujoco_c", {"task": task.name, "steps_per_demo": k * tsteps,

@@ -1,8 +1,9 @@
 """Analysis: where slide_block's layout can be placed so that the executor reaches every push.
 
     python benchmarks/slide_block_reach.py [--out reach.json]
+    python benchmarks/slide_block_reach.py --grid 3,3,2 --out /tmp/reach.json   # a CPU smoke run
 
-For a grid of layout origins (the block) over the front of the table, 24 yaws and the four
+For a grid of layout origins (the block) over the front of the table (15 x 21), 24 yaws and the four
 variations, runs `slide_block.path_reachable` (the executor's IK, keypose after keypose from
 home, on the expert's pushes) and prints a map: `#` where every yaw and variation
 is reached, `+` where at least 95% are, `.` elsewhere. `slide_block.REGION` is chosen inside
@@ -41,9 +42,15 @@ def reach_map(xs: np.ndarray, ys: np.ndarray, yaws: np.ndarray, chunk: int = 409
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default=None, help="write the map as JSON here")
+    p.add_argument("--grid", default="15,21,24", metavar="NX,NY,NYAW",
+                   help="origins along x and y, and yaws (default 15,21,24; fewer: a smoke run)")
     args = p.parse_args(argv)
-    xs, ys = np.linspace(0.0, 0.42, 15), np.linspace(-0.3, 0.3, 21)
-    yaws = np.linspace(-math.pi, math.pi, 24, endpoint=False)
+    try:
+        nx, ny, nyaw = (int(v) for v in args.grid.split(","))
+    except ValueError:
+        p.error(f"--grid {args.grid!r}: expected three integers NX,NY,NYAW")
+    xs, ys = np.linspace(0.0, 0.42, nx), np.linspace(-0.3, 0.3, ny)
+    yaws = np.linspace(-math.pi, math.pi, nyaw, endpoint=False)
     t0 = time.time()
     ok = reach_map(xs, ys, yaws)
     frac = ok.mean(axis=(2, 3))

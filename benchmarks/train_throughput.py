@@ -9,10 +9,10 @@ augment, render stage 1 and 2 views, both stages forward and backward, LAMB) and
 jitted, of its parts: view preparation alone, forward + backward on prepared inputs, and the
 optimizer update; samples/s; model FLOPs a sample, counted analytically (matmuls and convs,
 2 FLOPs a multiply-add; training = 3x forward) and by XLA's cost analysis of the forward;
-utilisation of the device's dense bf16 peak. Inference: `policy.act` (rendering, both stages,
-the heatmap search, the heads) at each --infer-batches size. The data are synthetic 4-camera
-RGB-D observations of 128x128 (65,536 points), like the simulator's. Impure (timing, I/O);
-writes JSON with the device's name.
+utilisation of the device's dense bf16 peak. Inference: `cpjax.train.inputs.infer` (fusing and
+rendering the views, both stages, the heatmap search, the heads) at each --infer-batches size.
+The data are synthetic 4-camera RGB-D observations of 128x128 (65,536 points), like the
+simulator's. Impure (timing, I/O); writes JSON with the device's name.
 """
 
 from __future__ import annotations
@@ -35,9 +35,11 @@ import numpy as np  # noqa: E402
 from _timing import timed  # noqa: E402  (benchmarks/, the script's own folder)
 from cpjax import config as cfgmod  # noqa: E402
 from cpjax import geometry as geo  # noqa: E402
-from cpjax import optim  # noqa: E402
+from cpjax import optim, schema  # noqa: E402
 from cpjax.nets import policy, text  # noqa: E402
-from cpjax.train import data  # noqa: E402
+from cpjax.sim.tasks import vocabulary  # noqa: E402
+from cpjax.train import data, distributed, inputs  # noqa: E402
+from cpjax.train import state as statelib  # noqa: E402
 from cpjax.train import step as steplib  # noqa: E402
 
 # Dense bf16 peaks (no sparsity), FLOP/s, from NVIDIA's datasheets (SXM parts).
@@ -76,9 +78,10 @@ def forward_flops(cfg) -> dict:
     return out
 
 
-def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
+def synthetic_samples(n: int, hw: int = 128, seed: int = 0, text_len: int = 16, text_vocab: int = 1024) -> schema.Sample:
     """n observations of a plane at z = 0.8 through 4 cameras around the scene (65,536 points at
-    128x128), random colours and actions inside the bounds."""
+    128x128), random colours and actions inside the bounds; the hand's pose in the
+    proprioception is the action's, the gripper state random."""
     rng = np.random.default_rng(seed)
     eyes = np.array([[1.3, 0.0, 1.6], [0.2, 0.9, 1.7], [0.2, -0.9, 1.7], [0.6, 0.0, 1.3]])
     K = geo.intrinsics(60.0, hw, hw).astype(np.float32)
@@ -86,17 +89,23 @@ def synthetic_samples(n: int, hw: int = 128, seed: int = 0) -> data.Samples:
     u, v = np.meshgrid(np.arange(hw) + 0.5, np.arange(hw) + 0.5)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
     depth = np.stack([np.clip((0.8 - c2w[c, 2, 3]) / (rays @ c2w[c, :3, :3].T)[..., 2], 0, None) for c in range(4)])
-    act = np.zeros((n, 9), np.float32)
-    act[:, :3] = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (n, 3))
-    act[:, 3:7] = np.asarray(geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (n, 3)))))
-    tok, mask = text.tokenize(["push the maroon button, then the green button"] * n, 16, 1024)
-    return data.Samples(
-        rgb=rng.integers(0, 255, (n, 4, hw, hw, 3), dtype=np.uint8),
-        depth=np.broadcast_to(depth.astype(np.float32), (n, 4, hw, hw)).copy(),
+    translation = rng.uniform([0.0, -0.3, 0.8], [0.5, 0.3, 1.1], (n, 3))
+    quat = geo.euler_xyz_to_quat(jnp.asarray(rng.uniform(-3, 3, (n, 3))))
+    zeros = np.zeros((n, 1), np.float32)
+    act = np.asarray(schema.pack_action(schema.Action(translation, quat, gripper_open=zeros, ignore_collision=zeros)))
+    a = schema.action_parts(act)
+    rgb = rng.integers(0, 255, (n, 4, hw, hw, 3), dtype=np.uint8)
+    proprio = np.zeros((n, schema.PROPRIO_SIZE), np.float32)
+    grip = proprio[:, schema.GRIPPER_STATE]  # gripper open, the two fingers, the keyframe index: random
+    proprio[:, schema.GRIPPER_STATE] = rng.uniform(0, 1, grip.shape)
+    proprio[:, schema.PROPRIO["hand_pos"]] = a.translation
+    proprio[:, schema.PROPRIO["hand_quat"]] = a.quat
+    tok, mask = text.tokenize(["push the maroon button, then the green button"] * n, text_len, text_vocab, vocabulary())
+    obs = schema.Observation(
+        rgb=rgb, depth=np.broadcast_to(depth.astype(np.float32), (n, 4, hw, hw)).copy(),
         intrinsics=np.broadcast_to(K, (n, 4, 3, 3)).copy(), cam2world=np.broadcast_to(c2w, (n, 4, 4, 4)).copy(),
-        proprio=np.concatenate([rng.uniform(0, 1, (n, 4)), act[:, :7]], -1).astype(np.float32),  # rollout.PROPRIO_LAYOUT
-        action=act, tokens=tok, token_mask=mask,
-        task=np.zeros(n, np.int32))
+        proprio=proprio)
+    return schema.Sample(obs, action=act, tokens=tok, token_mask=mask, task=np.zeros(n, np.int32))
 
 
 SCOPES = ("prepare", "optimizer", "text", "heads", "patchify", "within_view", "joint", "upsample")
@@ -198,8 +207,8 @@ def profile_steps(step, state, samples, index, steps: int = 3):
 
 def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True, profile: bool = False) -> dict:
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, batch=batch, warmup=1))
-    mesh = steplib.make_mesh()
-    state = steplib.replicate(steplib.init_state(cfg), mesh)
+    mesh = distributed.make_mesh()
+    state = distributed.replicate(statelib.init_state(cfg), mesh)
     step = steplib.make_train_step(cfg, mesh, state.params)
     t0 = time.perf_counter()
     state, _ = step(state, samples, index)
@@ -224,13 +233,13 @@ def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True,
         return head
 
     # Parts, jitted apart (their sum exceeds the fused step a little).
-    idx = jnp.arange(batch) % samples.rgb.shape[0]
+    idx = jnp.arange(batch) % samples.action.shape[0]
     batch_s = data.gather(samples, idx)
     keys = jax.random.split(jax.random.PRNGKey(1), batch)
     prep_fn = jax.jit(jax.vmap(lambda k, s: steplib.prepare_one(k, s, cfg)))
     prep = prep_fn(keys, batch_s)
     grad_fn = jax.jit(jax.value_and_grad(lambda p, b, q: steplib.loss_fn(p, b, q, cfg)[0]))
-    opt = steplib.make_optimizer(cfg, state.params)
+    opt = statelib.make_optimizer(cfg, state.params)
     grads = grad_fn(state.params, batch_s, prep)[1]
     opt_fn = jax.jit(lambda g, s, p: optim.apply_updates(p, opt.update(g, s, p)[0]))
     fwd = jax.jit(lambda p, b, q: steplib.loss_fn(p, b, q, cfg)[0])
@@ -251,9 +260,8 @@ def bench_train(cfg, batch: int, iters: int, samples, index, parts: bool = True,
 
 def bench_infer(cfg, batch: int, iters: int, samples) -> dict:
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
-    s = data.gather(samples, jnp.arange(batch) % samples.rgb.shape[0])
-    fn = jax.jit(lambda p, s: policy.act(p, s.rgb, s.depth, s.intrinsics, s.cam2world, s.proprio, s.tokens,
-                                         s.token_mask, cfg.net))
+    s = data.gather(samples, jnp.arange(batch) % samples.action.shape[0])
+    fn = jax.jit(lambda p, s: inputs.infer(p, s.obs, s.tokens, s.token_mask, cfg))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(params, s))
     compile_s = time.perf_counter() - t0
@@ -288,7 +296,9 @@ def main(argv=None):
     peak = peak_flops(dev.device_kind)
     res["bf16_peak_flops"] = peak
     n_data = 256
-    samples = steplib.replicate(jax.tree.map(jnp.asarray, synthetic_samples(n_data)), steplib.make_mesh())
+    samples = distributed.replicate(jax.tree.map(jnp.asarray, synthetic_samples(n_data, text_len=cfg.net.text_len,
+                                                                                 text_vocab=cfg.net.text_vocab)),
+                                    distributed.make_mesh())
     index = data.TaskIndex(jnp.array([0], jnp.int32), jnp.array([n_data], jnp.int32))
     out = Path(args.out) if args.out else None
 
