@@ -9,8 +9,10 @@ A checkpoint is a directory (format in docs/checkpoints.md) holding
 
 `save` writes a new state file in full, then atomically replaces meta.json to name it, then
 removes files meta.json no longer names: at every instant meta.json names a complete state
-file, so a crash leaves the previous checkpoint or the new one, never none. `restore` checks
-the config, the key set, and every key's shape, dtype and checksum. Impure (file I/O).
+file, so a crash leaves the previous checkpoint or the new one, never none. `save` refuses a
+state holding a non-finite float (inf or nan) before writing anything, so a poisoned state never
+replaces a good checkpoint. `restore` checks the config, the key set, every key's shape, dtype
+and checksum, and that every float array is finite. Impure (file I/O).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from pathlib import Path
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cpjax import config as cfgmod
@@ -54,6 +57,10 @@ _KEY_PART = re.compile(r"[A-Za-z0-9_-]+")
 # What a damaged npz raises while being read: a truncated or zero-byte file, a bad zip
 # directory or CRC, a bad .npy header, a member missing.
 _READ_ERRORS = (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+# What a refusal to restore a non-finite array adds to its one line.
+_NON_FINITE_HINT = "; not restored (restore(..., allow_nonfinite=True) loads it, for debugging)"
 
 
 class CheckpointError(BadInput):
@@ -98,6 +105,22 @@ def _sha256(x: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(x).reshape(-1).view(np.uint8)).hexdigest()
 
 
+def _non_finite(x: np.ndarray) -> int:
+    """How many elements of `x` are inf or nan (0 for integer and bool arrays). Floating by
+    jnp's rule, which counts ml_dtypes' bfloat16 and kin (NumPy's does not)."""
+    if not jnp.issubdtype(x.dtype, jnp.inexact) or x.size == 0:
+        return 0
+    # Fast path: min and max propagate a nan and show an inf, with no temporary array (0.06 s
+    # for 300 MB of float32, against 0.3 s to count; the sha256 takes 0.2-0.3 s).
+    if jnp.issubdtype(x.dtype, jnp.floating) and np.isfinite(x.min()) and np.isfinite(x.max()):
+        return 0
+    return int(x.size - np.count_nonzero(np.isfinite(x)))
+
+
+def _non_finite_error(where, key: str, x: np.ndarray) -> str:
+    return f"{where}: array {key} holds {_non_finite(x)} non-finite values (inf or nan) of {x.size}"
+
+
 def _record(x: np.ndarray) -> dict:
     return {"shape": list(x.shape), "dtype": str(x.dtype), "sha256": _sha256(x)}
 
@@ -117,7 +140,9 @@ def save(path: str | os.PathLike, state, cfg, *, vocab=()) -> Path:
     `vocab` as the checkpoint directory `path`, replacing one there; returns the path.
 
     Crash-safe: at every instant `path` holds the previous checkpoint or the new one, complete.
-    Files left by a writer killed earlier are removed.
+    Files left by a writer killed earlier are removed. A state with a non-finite float anywhere
+    is refused (CheckpointError naming the first such key and its count) before anything is
+    written: `path` stays as it was.
     """
     path = Path(os.path.abspath(os.fspath(path)))
     if path.exists() and not path.is_dir():
@@ -128,6 +153,12 @@ def save(path: str | os.PathLike, state, cfg, *, vocab=()) -> Path:
         raise CheckpointError(f"cannot checkpoint this state: two leaves are named {dup}")
     arrays = {k: np.asarray(x) for k, x in zip(keys, leaves)}
     step = int(np.asarray(state.step))
+    bad = [k for k, x in arrays.items() if _non_finite(x)]
+    if bad:
+        more = f" (and {len(bad) - 1} more arrays)" if len(bad) > 1 else ""
+        kept = "the checkpoint there is kept as it was" if path.exists() else "nothing was written"
+        raise CheckpointError(f"refusing to checkpoint step {step}: "
+                              f"{_non_finite_error(path, bad[0], arrays[bad[0]])}{more}; {kept}")
     fresh = not path.exists()
     # A first checkpoint is built in a hidden sibling and renamed into place, so `path` exists
     # only once it is complete (the training loop reads an existing path as a run to resume).
@@ -237,7 +268,8 @@ def check_config(meta: dict, cfg, path, allowed: tuple[str, ...] = RESUMABLE_DIF
                 f"{path}: checkpoint made with {k}={have.get(k)!r}, this config has {k}={want.get(k)!r}")
 
 
-def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUMABLE_DIFFERENCES, only: str = ""):
+def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUMABLE_DIFFERENCES, only: str = "",
+            *, allow_nonfinite: bool = False):
     """The checkpoint's state (NumPy leaves) with `like`'s tree structure (e.g. a freshly
     initialised state), each leaf found by its tree path, so a reordered tree restores right.
 
@@ -245,6 +277,12 @@ def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUM
     and every key's shape and dtype against `like` and its content against the sha256 in
     meta.json; a mismatch is a one-line CheckpointError naming the first bad key. A schema 1
     checkpoint is read in flatten order, shapes and dtypes checked.
+
+    Every float array of either schema must be finite: a checkpoint holding an inf or nan (one
+    written before `save` refused them, or by other code) is a one-line CheckpointError naming
+    the first such key, unless `allow_nonfinite` (for debugging a diverged run: it then loads).
+    The arrays themselves are checked, not a record in meta.json, which could only repeat what
+    this `save` already guarantees and says nothing of checkpoints written before it.
     """
     keys, ref, treedef = _named_leaves(like)
     # A writer may replace the checkpoint between our reading meta.json and opening the state
@@ -253,7 +291,7 @@ def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUM
         meta = read_meta(path)
         check_config(meta, cfg, path, allowed, only)
         if meta["schema"] == 1:
-            return jax.tree.unflatten(treedef, _read_schema1(Path(path), ref))
+            return jax.tree.unflatten(treedef, _read_schema1(Path(path), ref, keys, allow_nonfinite))
         f = Path(path) / meta["state"]
         try:
             z = np.load(f, allow_pickle=False)
@@ -264,11 +302,12 @@ def restore(path: str | os.PathLike, like, cfg, allowed: tuple[str, ...] = RESUM
         except _READ_ERRORS as e:
             raise CheckpointError(f"{f}: unreadable checkpoint state ({_one_line(e)})") from None
         with z:
-            return jax.tree.unflatten(treedef, _read_arrays(f, z, meta["arrays"], keys, ref))
+            return jax.tree.unflatten(treedef, _read_arrays(f, z, meta["arrays"], keys, ref, allow_nonfinite))
 
 
-def _read_arrays(f: Path, z, records: dict, keys: list[str], ref: list) -> list[np.ndarray]:
-    """The arrays of `keys` from the open npz `z`, each checked against its record and `ref`."""
+def _read_arrays(f: Path, z, records: dict, keys: list[str], ref: list, allow_nonfinite: bool = False) -> list[np.ndarray]:
+    """The arrays of `keys` from the open npz `z`, each checked against its record and `ref`,
+    and to be finite unless `allow_nonfinite`."""
     for k in keys:
         if k not in records:
             raise CheckpointError(f"{f.parent}: checkpoint has no array {k}, which this model has")
@@ -289,13 +328,16 @@ def _read_arrays(f: Path, z, records: dict, keys: list[str], ref: list) -> list[
             a = a.view(r.dtype)  # NumPy stores ml_dtypes' bfloat16 and kin as raw bytes
         if [list(a.shape), str(a.dtype)] != list(want) or _sha256(a) != rec["sha256"]:
             raise CheckpointError(f"{f}: array {k} does not match its sha256 in meta.json (corrupt or swapped)")
+        if not allow_nonfinite and _non_finite(a):
+            raise CheckpointError(_non_finite_error(f.parent, k, a) + _NON_FINITE_HINT)
         out.append(a)
     return out
 
 
-def _read_schema1(path: Path, ref: list) -> list[np.ndarray]:
+def _read_schema1(path: Path, ref: list, keys: list[str], allow_nonfinite: bool = False) -> list[np.ndarray]:
     """A schema 1 checkpoint's `leaf_i` arrays, in `like`'s flatten order (schema 1 stored no
-    names, so a reordered tree cannot be detected: the shapes are all that is checked)."""
+    names, so a reordered tree cannot be detected: the shapes are all that is checked), each
+    finite unless `allow_nonfinite` (named by its `leaf_i` and the key of `like` it is read as)."""
     f = path / "state.npz"
     try:
         with np.load(f, allow_pickle=False) as z:
@@ -307,4 +349,6 @@ def _read_schema1(path: Path, ref: list) -> list[np.ndarray]:
     for i, (a, r) in enumerate(zip(leaves, ref)):
         if a.shape != tuple(r.shape) or a.dtype != r.dtype:
             raise CheckpointError(f"{path}: array {i} is {a.dtype}{list(a.shape)}, this model wants {r.dtype}{list(r.shape)}")
+        if not allow_nonfinite and _non_finite(a):
+            raise CheckpointError(_non_finite_error(path, f"leaf_{i} (read as {keys[i]})", a) + _NON_FINITE_HINT)
     return leaves

@@ -3,9 +3,11 @@ the action loss, and update with LAMB.
 
 `train_step(state, samples, index) -> (state, metrics)` is pure: the batch is drawn from the
 state's key, so the same state gives the same next state bit for bit (what exact resume
-relies on). A step whose loss or gradient is not finite returns the state unchanged, key
-included, with `metrics["finite"]` False: every later call repeats the same failing step, so
-the loop can check only when it logs, stop, and report that step's metrics.
+relies on). A step whose loss, gradient, new parameters or new optimizer state is not finite
+(a finite gradient times a huge learning rate can still overflow a weight) returns the state
+unchanged, key included, with `metrics["finite"]` False: every later call repeats the same
+failing step, so the loop can check only when it logs, stop, and report that step's metrics,
+and a state it holds is never poisoned.
 """
 
 from __future__ import annotations
@@ -73,6 +75,15 @@ def loss_fn(params, batch: Sample, prep: Prepared, cfg):
     return loss2 + trans1, metrics
 
 
+def all_finite(tree) -> jax.Array:
+    """bool []: every floating leaf of `tree` is finite. Integer leaves (the step, LAMB's count,
+    8-bit moments' uint8 codes) hold no inf or nan and are skipped; a quantised moment's float32
+    absmax is checked, and carries any inf or nan of the moment it scales. One `jnp.all` over
+    one `isfinite(...).all()` a leaf."""
+    flags = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(flags)) if flags else jnp.bool_(True)
+
+
 def make_train_step(cfg, mesh, params):
     """The jitted train step for `cfg` over the devices of `mesh` (axis "data"): the batch is
     split over devices, parameters and optimizer state are replicated (data parallel; one
@@ -94,7 +105,7 @@ def make_train_step(cfg, mesh, params):
             updates, opt_state = opt.update(grads, state.opt_state, state.params)
             params = optim.apply_updates(state.params, updates)
             grad_norm = optim.global_norm(grads)
-            finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+            finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & all_finite((params, opt_state))
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
             new = keep(TrainState(params, opt_state, state.step + 1, key), state)
         metrics = dict(metrics, grad_norm=grad_norm, finite=finite, lr=lr(state.step))
@@ -103,4 +114,4 @@ def make_train_step(cfg, mesh, params):
     return jax.jit(step, donate_argnums=(0,))
 
 
-__all__ = ["Prepared", "loss_fn", "make_train_step", "prepare_one"]
+__all__ = ["Prepared", "all_finite", "loss_fn", "make_train_step", "prepare_one"]
