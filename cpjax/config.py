@@ -1,17 +1,22 @@
 """Frozen configs and the presets cpu_tiny, gpu_small and paper.
 
 A preset is a `Config`; variants come from `dataclasses.replace` or from command-line
-overrides `section.field=value` (`apply_overrides`). Unknown presets, fields and malformed
-values raise ConfigError with one line naming the problem.
+overrides `section.field=value` (`apply_overrides`), which end in `validate`: every number
+in its range (`RANGES`), every choice known, the fields consistent. Unknown presets, fields
+and malformed or out-of-range values raise ConfigError with one line naming the problem;
+`check_flag` and `check_scene` give the command lines' own numbers the same treatment.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 
 from cpjax.errors import BadInput
 from cpjax.nets import layers
 from cpjax.nets.mvt import NetConfig
+from cpjax.schema import words
 from cpjax.sim.config import SimConfig
 
 CORE_TASKS = "push_buttons,slide_block_to_color_target,stack_blocks"
@@ -113,6 +118,141 @@ def preset(name: str) -> Config:
     return PRESETS[name]
 
 
+# What a number may be. Ints are at most int32's largest: JAX (x64 off) counts steps, scan
+# lengths and episode indices in int32, so a larger count overflows. Floats are finite and
+# within float32's range, which the device computes in (1e39 would be inf there).
+INT_MAX = 2**31 - 1
+FLOAT32_MAX = 3.4028234663852886e38  # np.finfo(np.float32).max
+# Seeds: jax.random.PRNGKey accepts any int64 (an OverflowError beyond), but with x64 off it
+# keeps only the low 32 bits, so seeds s and s + 2**32 (or -1 and 2**32 - 1) would be the same
+# key. Seeds lie in 0..2**31 - 1, leaving 2**31 of head room below 2**32 for the seeds derived
+# from them: demos of task i use seed + 1000 i (+ 1 for variations), evaluation eval.seed +
+# 1000 s + t (+ 1), a scene's variation seed + 7919; with at most MAX_SEEDS seeds that adds
+# at most about 10**6.
+SEED_MAX = 2**31 - 1
+# Episodes a task (demos, held-out demos, evaluation episodes, a CLI's --episodes): at the
+# best measured demo rate (77 demos/s on an H100, docs/benchmarks.md) a million is 3.6 hours
+# a task and about 9 TB of shards; more is a typo, refused before it starts.
+MAX_EPISODES = 1_000_000
+MAX_SEEDS = 1000  # evaluation seeds (RLBench's protocol: 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """Where a number may lie: lo <= x <= hi (lo < x with `above`). hi None: the type's own
+    limit (INT_MAX, FLOAT32_MAX). NaN never, and inf only where hi is inf. `why` follows the
+    refusal of the bound it explains: hi where one is given, else lo."""
+
+    lo: float = 0
+    hi: float | None = None
+    above: bool = False
+    why: str = ""
+
+    def refusal(self, x) -> tuple[str, str] | None:
+        """(what x must be, why) when x is out of this range, e.g. ("must be >= 1", ""); None
+        when it is in it."""
+        hi = self.hi if self.hi is not None else FLOAT32_MAX if isinstance(x, float) else INT_MAX
+        if isinstance(x, float) and not math.isfinite(x) and not x == hi == math.inf:  # NaN fails every test below
+            return "must be finite", ""
+        if x < self.lo or (self.above and x == self.lo):
+            return f"must be {'>' if self.above else '>='} {self.lo}", "" if self.hi is not None else self.why
+        if x > hi:
+            return f"must be <= {hi}", self.why if self.hi is not None else f"{type(x).__name__}32's largest"
+        return None
+
+
+COUNT = Range(1)  # divided by, allocated or looped over: at least one
+EPISODES = Range(1, MAX_EPISODES, why="a task; a million demos take hours and terabytes")
+EPISODES_OR_NONE = Range(0, MAX_EPISODES, why=EPISODES.why)  # held-out demos, videos a task
+SEEDS = Range(1, MAX_SEEDS, why="evaluation seeds; eval.seed + 1000 s + t stays within 32 bits")
+SEED = Range(0, SEED_MAX, why="PRNGKey keeps 32 bits; the rest is head room for seeds derived from it")
+POSITIVE = Range(0.0, above=True)
+
+# Every numeric field's range (a test checks that each one is listed). The lower bounds come
+# from how the code uses the field: 1 where it divides by it, allocates or scans over it, or
+# where 0 would do nothing (an IK of no iterations reaches nothing); 0 where 0 means "off".
+RANGES = {
+    "sim.scene.timestep": POSITIVE,
+    "sim.scene.image_size": COUNT,
+    "sim.scene.solver_iterations": Range(1, why="with none the contact solver never runs"),
+    "sim.scene.ls_iterations": Range(1, why="with none the solver's line search never runs"),
+    "sim.control.move_steps": COUNT,  # the path divides by it
+    "sim.control.approach_steps": COUNT,  # the path divides by it
+    "sim.control.settle_steps": Range(0),
+    "sim.control.gripper_steps": Range(1, why="with none the gripper phase, where grasps change, never runs"),
+    "sim.control.pre_pose_dist": Range(0.0),
+    "sim.control.ik_iters": Range(1, why="with none IK returns its seed and reaches nothing"),
+    "sim.control.ik_damping": Range(0.0, above=True, why="undamped, the solve fails at a singular Jacobian"),
+    "sim.control.pos_tol": Range(0.0, above=True, why="an error is never below 0: nothing would be reachable"),
+    "sim.control.rot_tol": Range(0.0, above=True, why="an error is never below 0: nothing would be reachable"),
+    "sim.control.record_every": Range(0),  # 0: no recording
+    "sim.control.n_via": COUNT,  # via points at i / n_via
+    "sim.control.arc_height": Range(0.0),
+    "sim.control.via_iters": Range(1, why="with none the via points stay at the start"),
+    "sim.batch": COUNT,
+    "net.image_size": COUNT,
+    "net.patch": COUNT,
+    "net.width": COUNT,
+    "net.heads": COUNT,
+    "net.depth_view": COUNT,
+    "net.depth_joint": COUNT,
+    "net.mlp_ratio": COUNT,
+    "net.im_channels": COUNT,
+    "net.text_vocab": COUNT,  # and fits the vocabulary: checked when tokenizing (its own per checkpoint)
+    "net.text_len": COUNT,
+    "net.text_depth": COUNT,
+    "net.head_hidden": COUNT,
+    "net.rot_bins": COUNT,
+    "net.zoom": POSITIVE,
+    "train.episodes": EPISODES,
+    "train.val_episodes": EPISODES_OR_NONE,  # 0: no validation
+    "train.demo_seed": SEED,
+    "train.batch": COUNT,
+    "train.steps": COUNT,
+    "train.lr": Range(0.0),  # 0: the paper's rule
+    "train.warmup": Range(0),  # and <= train.steps, below
+    "train.weight_decay": Range(0.0),
+    "train.clip_norm": Range(0.0, math.inf),  # 0 or inf: no clipping (meta.json stores inf as "inf")
+    "train.seed": SEED,
+    "train.aug_translation": Range(0.0),
+    "train.aug_yaw": Range(0.0, 180.0, why="degrees either way; 180 already covers every yaw"),
+    "train.stage2_noise": Range(0.0),
+    "train.log_every": COUNT,  # step % log_every
+    "train.ckpt_every": COUNT,  # step % ckpt_every
+    "eval.episodes": EPISODES,
+    "eval.seeds": SEEDS,
+    "eval.max_steps": COUNT,
+    "eval.seed": SEED,
+}
+TEXT_FIELDS = ("train.tasks",)  # free text here; pipeline.config_of_args checks the task names
+
+_INT = re.compile(r"[+-]?[0-9]+")
+_FLOAT = re.compile(r"[+-]?(([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|inf|infinity|nan)", re.IGNORECASE)
+
+
+def integer(text: str) -> int:
+    """An int written in ASCII decimal digits, as str() writes it (ValueError otherwise).
+    Stricter than int(): no "1_000" (a typo for 1.000 as often as a thousand), no non-ASCII
+    digits ("١٢"), so that a value has one spelling, the one checkpoints store."""
+    if not _INT.fullmatch(text):
+        raise ValueError("expected an integer")
+    try:
+        return int(text)
+    except ValueError:  # past Python's 4300 digits
+        raise ValueError("too many digits") from None
+
+
+def number(text: str) -> float:
+    """A float in the same strict ASCII notation ("1e-4", ".5", "inf"); ValueError otherwise,
+    also for a literal beyond float range ("1e999", which float() reads as inf)."""
+    if not _FLOAT.fullmatch(text):
+        raise ValueError("expected a number")
+    value = float(text)
+    if math.isinf(value) and "inf" not in text.lower():
+        raise ValueError("beyond float range")
+    return value
+
+
 def _parse(text: str, like):
     if isinstance(like, bool):
         if text.lower() in ("1", "true", "yes", "on"):
@@ -121,12 +261,18 @@ def _parse(text: str, like):
             return False
         raise ValueError("expected true or false")
     if isinstance(like, int):
-        return int(text)
+        return integer(text)
     if isinstance(like, float):
-        return float(text)
+        return number(text)
     if isinstance(like, str):
         return text
     raise ValueError(f"cannot set a field of type {type(like).__name__}")
+
+
+def _shown(value) -> str:
+    """repr(value), cut to 60 characters: a message stays one readable line."""
+    s = repr(value)
+    return s if len(s) <= 60 else s[:57] + "..."
 
 
 def _set(obj, path: list[str], text: str, full: str):
@@ -143,41 +289,81 @@ def _set(obj, path: list[str], text: str, full: str):
     try:
         value = _parse(text, cur)
     except ValueError as e:
-        raise ConfigError(f"malformed value for {full!r}: {text!r} ({e})") from None
-    if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
-        raise ConfigError(f"malformed value for {full!r}: {text!r} (must be >= 0)")
+        raise ConfigError(f"malformed value for {full!r}: {_shown(text)} ({e})") from None
     return dataclasses.replace(obj, **{path[0]: value})
 
 
-def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
-    """Apply `section.field=value` strings, e.g. `sim.batch=8`, `sim.control.move_steps=80`."""
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"malformed override {item!r}: expected section.field=value")
-        key, text = item.split("=", 1)
-        cfg = _set(cfg, key.strip().split("."), text.strip(), key.strip())
+def _bad(path: str, value, why: str) -> ConfigError:
+    return ConfigError(f"malformed value for {path!r}: {_shown(value)} ({why})")
+
+
+def validate(cfg: Config) -> Config:
+    """`cfg` if every field is in its range (RANGES) or among its choices and the fields agree
+    with each other; ConfigError naming the first that is not, its value and why."""
+    if cfg.name not in PRESETS:  # checkpoints rebuild a config from its preset
+        raise _bad("name", cfg.name, f"a preset's name: {', '.join(PRESETS)}")
     if cfg.variant not in VARIANTS:
         raise ConfigError(f"unknown variant {cfg.variant!r}; implemented variants: {', '.join(VARIANTS)}")
-    for name in ("batch", "steps", "episodes"):
-        if getattr(cfg.train, name) < 1:
-            raise ConfigError(f"malformed value for 'train.{name}': {getattr(cfg.train, name)} (must be >= 1)")
+    for name, allowed in (("attention", layers.ATTENTION_IMPLS), ("remat_policy", tuple(layers.REMAT_POLICIES))):
+        if getattr(cfg.net, name) not in allowed:
+            raise ConfigError(f"malformed value for 'net.{name}': {getattr(cfg.net, name)!r} (one of {', '.join(allowed)})")
+    for path, value in flatten(cfg).items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out = RANGES.get(path, Range()).refusal(value)
+            if out:
+                raise _bad(path, value, f"{out[0]}: {out[1]}" if out[1] else out[0])
     if cfg.net.image_size % cfg.net.patch:
         raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
     if cfg.net.width % cfg.net.heads:
         raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
-    for name, allowed in (("attention", layers.ATTENTION_IMPLS), ("remat_policy", tuple(layers.REMAT_POLICIES))):
-        if getattr(cfg.net, name) not in allowed:
-            raise ConfigError(f"malformed value for 'net.{name}': {getattr(cfg.net, name)!r} (one of {', '.join(allowed)})")
     if cfg.train.warmup > cfg.train.steps:
         raise ConfigError(f"malformed value for 'train.warmup': {cfg.train.warmup} exceeds train.steps={cfg.train.steps}")
-    sim = cfg.sim
-    if sim.batch < 1:
-        raise ConfigError(f"malformed value for 'sim.batch': {sim.batch} (must be >= 1)")
-    rec = sim.control.record_every
-    for phase in ("arm_steps", "gripper_steps"):
-        if rec and getattr(sim.control, phase) % rec:
-            raise ConfigError(f"malformed value for 'sim.control.record_every': {rec} must divide {phase}={getattr(sim.control, phase)}")
+    ctl = cfg.sim.control
+    for phase in ("arm_steps", "gripper_steps"):  # frames are recorded in whole chunks of a phase
+        if ctl.record_every and getattr(ctl, phase) % ctl.record_every:
+            raise ConfigError(f"malformed value for 'sim.control.record_every': {ctl.record_every} must divide "
+                              f"{phase}={getattr(ctl, phase)}")
     return cfg
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """Apply `section.field=value` strings, e.g. `sim.batch=8`, `sim.control.move_steps=80`,
+    then `validate` the result."""
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"malformed override {_shown(item)}: expected section.field=value")
+        key, text = item.split("=", 1)
+        cfg = _set(cfg, key.strip().split("."), text.strip(), key.strip())
+    return validate(cfg)
+
+
+def check_flag(flag: str, value, allowed: Range):
+    """A command-line number (`--episodes`, `--seed`) checked before any work: the value, or
+    ConfigError "--episodes must be >= 1, got 0"."""
+    out = allowed.refusal(value)
+    if out:
+        raise ConfigError(f"{flag} {out[0]}, got {_shown(value)}" + (f" ({out[1]})" if out[1] else ""))
+    return value
+
+
+def check_scene(task, seed: int, variation: int | None) -> None:
+    """--seed and --variation of a one-scene command (sim render and video, render show),
+    checked before any work; ConfigError naming what is wrong."""
+    check_flag("--seed", seed, SEED)
+    if variation is not None:
+        try:
+            task.check_variation(variation)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
+
+def check_instructions(cfg: Config, tasks) -> None:
+    """ConfigError unless every instruction of `tasks` (Task objects) fits net.text_len words:
+    the tokenizer refuses to truncate one, which it would otherwise say only after the demos
+    are made (training) or the checkpoint is read (evaluation)."""
+    longest = max(len(words(t.instruction(v))) for t in tasks for v in range(t.n_variations))
+    if longest > cfg.net.text_len:
+        raise _bad("net.text_len", cfg.net.text_len, f"the tasks' instructions have up to {longest} words")
 
 
 def flatten(cfg) -> dict:

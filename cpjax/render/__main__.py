@@ -23,6 +23,7 @@ import numpy as np
 
 import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
 from cpjax import cli, io
+from cpjax import config as cfgmod
 from cpjax import render as rd
 from cpjax.errors import BadInput
 from cpjax.sim import media, raycast
@@ -35,12 +36,12 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("show", help="draw the virtual views of one simulated scene")
     s.add_argument("--task", required=True)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--variation", type=int, default=None, help="default: drawn from the seed")
+    s.add_argument("--seed", type=cfgmod.integer, default=0)
+    s.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
     s.add_argument("--out", required=True, help="a .png file")
-    s.add_argument("--size", type=int, default=224, help="view size in pixels (RVT-2: 224)")
-    s.add_argument("--scale", type=float, default=4.0, help="stage-2 zoom (RVT-2: 4)")
-    s.add_argument("--fov", type=float, default=90.0, help="dynamic view's field of view, degrees")
+    s.add_argument("--size", type=cfgmod.integer, default=224, help="view size in pixels (RVT-2: 224)")
+    s.add_argument("--scale", type=cfgmod.number, default=4.0, help="stage-2 zoom (RVT-2: 4)")
+    s.add_argument("--fov", type=cfgmod.number, default=90.0, help="dynamic view's field of view, degrees")
     s.add_argument("--overwrite", action="store_true")
     return p
 
@@ -58,6 +59,7 @@ def _colour_depth(depth, hit):
 
 def cmd_show(args) -> int:
     task = get_task(args.task)
+    cfgmod.check_scene(task, args.seed, args.variation)
     out = Path(args.out)
     if out.suffix.lower() != ".png":
         raise BadInput(f"--out must name a .png file, got {str(out)!r}")
@@ -65,8 +67,7 @@ def cmd_show(args) -> int:
         raise BadInput(f"--size must be in 8..1024 pixels, got {args.size}")
     if not 0.0 < args.fov < 180.0:
         raise BadInput(f"--fov must be in (0, 180) degrees, got {args.fov}")
-    if not args.scale > 0:
-        raise BadInput(f"--scale must be > 0, got {args.scale}")
+    cfgmod.check_flag("--scale", args.scale, cfgmod.POSITIVE)  # NaN and inf too
     cli.check_out(out, args.overwrite)
     world, st, variation = sample_episode(task, args.seed, args.variation)
 

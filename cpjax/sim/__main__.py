@@ -42,18 +42,18 @@ def _parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("generate", help="generate expert demonstrations")
     g.add_argument("--tasks", required=True, help="comma-separated task names, or all")
-    g.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    g.add_argument("--episodes", type=cfgmod.integer, required=True, help=f"episodes per task, at most {cfgmod.MAX_EPISODES:,}")
     g.add_argument("--config", default="cpu_tiny", help="preset: cpu_tiny, gpu_small, paper")
     g.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override, e.g. sim.batch=8")
     g.add_argument("--out", required=True, help="dataset directory (must not exist)")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=cfgmod.integer, default=0)
     g.add_argument("--overwrite", action="store_true")
 
     for name in ("render", "video"):
         r = sub.add_parser(name, help=f"{name} one episode")
         r.add_argument("--task", required=True)
-        r.add_argument("--seed", type=int, default=0)
-        r.add_argument("--variation", type=int, default=None, help="default: drawn from the seed")
+        r.add_argument("--seed", type=cfgmod.integer, default=0)
+        r.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
         r.add_argument("--out", required=True)
         r.add_argument("--overwrite", action="store_true")
         r.add_argument("--shadows", action="store_true")
@@ -66,11 +66,17 @@ def cmd_tasks(_args) -> int:
     return 0
 
 
-def cmd_generate(args) -> int:
+def generate_args(args):
+    """generate's flags and config, checked before any work: (tasks, config), or BadInput.
+    Reads, writes and compiles nothing."""
     tasks = get_tasks(args.tasks)
-    if args.episodes < 1:
-        raise BadInput(f"--episodes must be >= 1, got {args.episodes}")
-    cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
+    cfgmod.check_flag("--episodes", args.episodes, cfgmod.EPISODES)
+    cfgmod.check_flag("--seed", args.seed, cfgmod.SEED)  # task i's demos use --seed + 1000 i
+    return tasks, cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
+
+
+def cmd_generate(args) -> int:
+    tasks, cfg = generate_args(args)
     out = cli.check_out(args.out, args.overwrite)
     meta = {"config": args.config, "overrides": args.set, "seed": args.seed, "episodes": args.episodes,
             "tasks": [t.name for t in tasks]}
@@ -104,6 +110,7 @@ def cmd_generate(args) -> int:
 
 def cmd_render(args) -> int:
     task = get_task(args.task)
+    cfgmod.check_scene(task, args.seed, args.variation)
     out = cli.check_out(args.out, args.overwrite)
     world, st, variation = rollout.sample_episode(task, args.seed, args.variation)
     fr = jax.jit(lambda d, rgba: raycast.render(world, d, rgba, shadows=args.shadows))(st.d, st.ep.geom_rgba)
@@ -127,6 +134,7 @@ def cmd_render(args) -> int:
 
 def cmd_video(args) -> int:
     task = get_task(args.task)
+    cfgmod.check_scene(task, args.seed, args.variation)
     out = Path(args.out)
     if out.suffix.lower() != ".mp4":
         raise BadInput(f"--out must name an .mp4 file, got {str(out)!r}")

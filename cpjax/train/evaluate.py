@@ -26,8 +26,8 @@ from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding, PartitionSpec as P
 
 from cpjax import cli, io
+from cpjax import config as cfgmod
 from cpjax._compile import compile_missing, live_programs, program_groups
-from cpjax.errors import BadInput
 from cpjax.nets import text
 from cpjax.schema import CAMERA_NAMES
 from cpjax.sim import media, rollout
@@ -242,7 +242,7 @@ def write_results(out: Path, results: dict, videos: dict, fps: int = 2) -> str:
     """results.json, results.md (the Markdown table) and videos/TASK_I.mp4 in `out`, each
     written atomically; returns the table."""
     table = markdown_table(results)
-    io.write_text(out / "results.json", json.dumps(results, indent=1, sort_keys=True, allow_nan=False))
+    io.write_text(out / "results.json", io.dumps(results, indent=1, sort_keys=True))
     io.write_text(out / "results.md", table + "\n")
     for task, clips in videos.items():
         for j, frames in enumerate(clips):
@@ -260,30 +260,43 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m cpjax.train.evaluate", description="evaluate a checkpoint")
     p.add_argument("--ckpt", required=True, help="a checkpoint directory (RUN/checkpoint) or a run directory")
     p.add_argument("--tasks", default=None, help="comma-separated (default: the tasks it was trained on)")
-    p.add_argument("--episodes", type=int, default=None)
-    p.add_argument("--seeds", type=int, default=None)
-    p.add_argument("--video", type=int, default=0, help="write this many rollouts a task as mp4")
+    p.add_argument("--episodes", type=cfgmod.integer, default=None, help="a task and seed (default: the checkpoint's)")
+    p.add_argument("--seeds", type=cfgmod.integer, default=None, help="default: the checkpoint's")
+    p.add_argument("--video", type=cfgmod.integer, default=0, help="write this many rollouts a task as mp4")
     p.add_argument("--out", default=None, help="where results go (default: the run directory)")
     return p
 
 
+def check_args(args) -> tuple[str, ...] | None:
+    """The command's own flags, checked before the checkpoint is read (BadInput otherwise):
+    the tasks --tasks names, or None for the checkpoint's. None means "the checkpoint's" for
+    --episodes and --seeds too; a count given must be in range (0 is refused, not replaced)."""
+    if args.episodes is not None:
+        cfgmod.check_flag("--episodes", args.episodes, cfgmod.EPISODES)
+    if args.seeds is not None:
+        cfgmod.check_flag("--seeds", args.seeds, cfgmod.SEEDS)
+    cfgmod.check_flag("--video", args.video, cfgmod.EPISODES_OR_NONE)
+    return None if args.tasks is None else tuple(t.name for t in get_tasks(args.tasks))
+
+
 def _evaluate(args) -> int:
+    tasks = check_args(args)
     ckpt = Path(args.ckpt)
     if (ckpt / CKPT_NAME / "meta.json").exists():
         ckpt = ckpt / CKPT_NAME
     cfg = checkpoint.config_of(ckpt)
-    tasks = tuple(t.name for t in get_tasks(args.tasks or cfg.train.tasks))
-    episodes = args.episodes or cfg.eval.episodes
-    seeds = args.seeds or cfg.eval.seeds
-    if episodes < 1 or seeds < 1 or args.video < 0:
-        raise BadInput(f"--episodes and --seeds must be >= 1 and --video >= 0, got {episodes}, {seeds}, {args.video}")
+    if tasks is None:
+        tasks = tuple(t.name for t in get_tasks(cfg.train.tasks))
+    cfgmod.check_instructions(cfg, [get_task(t) for t in tasks])
+    episodes = cfg.eval.episodes if args.episodes is None else args.episodes
+    seeds = cfg.eval.seeds if args.seeds is None else args.seeds
+    out = cli.check_dir(Path(args.out) if args.out else ckpt.parent, "--out")  # before the sweep, not after
     # Only the network's fields matter to evaluation: a checkpoint that predates a training
     # field (its config lacks it) still evaluates.
     state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
     t0 = time.time()
     results, videos = evaluate(state.params, cfg, tasks, episodes, seeds, args.video, progress_line,
                                vocab=checkpoint.read_vocab(ckpt))
-    out = Path(args.out) if args.out else ckpt.parent
     print(write_results(out, results, videos))
     n = episodes * seeds * len(tasks)
     dt = time.time() - t0
