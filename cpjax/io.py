@@ -1,17 +1,24 @@
 """Atomic file and directory writes: a reader sees the old content or the new, never half.
 
-Every writer builds its output in a hidden temporary sibling (`.NAME.tmp-XXXX`, on the same
-file system) and renames it into place. Impure (file I/O).
+Every writer builds its output in a hidden temporary sibling (`.NAME.tmp-PID-XXXX`, on the same
+file system) and renames it into place. The writer's process id in the name lets the next
+writer of the same path remove what a killed one left (`remove_stale`). What is written gets
+the user's umask, like any other file. Impure (file I/O).
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterator
+
+_STALE = re.compile(r"\.(?P<name>.+)\.(?:tmp|old)-(?P<pid>\d+)-")
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
@@ -37,11 +44,45 @@ def remove(path: str | os.PathLike) -> None:
         shutil.rmtree(path, ignore_errors=True)
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def remove_stale(path: str | os.PathLike) -> list[Path]:
+    """Remove the hidden temporaries (`.NAME.tmp-PID-*`, `.NAME.old-PID-*`) that writers of
+    `path` left when they were killed: those whose process is gone. Returns what it removed."""
+    path = Path(os.path.abspath(os.fspath(path)))
+    gone = []
+    if path.parent.is_dir():
+        for f in path.parent.iterdir():
+            m = _STALE.match(f.name)
+            if m and m["name"] in (path.name, path.stem) and not _alive(int(m["pid"])):
+                remove(f)
+                gone.append(f)
+    return gone
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def temp_dir_beside(path: str | os.PathLike) -> Path:
-    """A new empty hidden directory `.NAME.tmp-XXXX` beside `path` (its parent is created)."""
+    """A new empty hidden directory `.NAME.tmp-PID-XXXX` beside `path` (its parent is created;
+    what killed writers left there is removed first), with the user's umask."""
     path = Path(os.path.abspath(os.fspath(path)))
     path.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    remove_stale(path)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-{os.getpid()}-", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
+    return tmp
 
 
 def replace_dir(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
@@ -53,7 +94,7 @@ def replace_dir(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
     tmp, path = Path(tmp), Path(os.path.abspath(os.fspath(path)))
     fsync_dir(tmp)
     if os.path.lexists(path):
-        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+        old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-{os.getpid()}-", dir=path.parent))
         aside = old / path.name
         os.rename(path, aside)
         try:
@@ -88,7 +129,8 @@ def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
     `out`, on an exception it is removed."""
     path = Path(os.path.abspath(os.fspath(path)))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.tmp-", suffix=path.suffix, dir=path.parent)
+    remove_stale(path)
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.tmp-{os.getpid()}-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp = Path(name)
     try:
@@ -109,7 +151,17 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _finite(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)  # "nan", "inf", "-inf": strict JSON has no such numbers
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def dumps(obj, **kw) -> str:
+    """Strict JSON (`json.dumps` with allow_nan=False) of `obj`, non-finite floats written as
+    the strings "nan", "inf", "-inf" so that every JSON parser reads the file."""
+    return json.dumps(_finite(obj), allow_nan=False, **kw)

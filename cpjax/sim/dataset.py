@@ -260,7 +260,9 @@ class DatasetWriter:
         if not os.path.lexists(p):
             return
         if not self.overwrite:
-            raise DatasetError(f"{p}: already exists (pass overwrite=True to replace it)")
+            what = "a dataset" if (p / MANIFEST_NAME).is_file() else f"not a complete dataset (no {MANIFEST_NAME})"
+            raise DatasetError(f"{p}: already exists and is {what}: remove it or write elsewhere "
+                               "(the generate command's --overwrite, DatasetWriter's overwrite=True, replaces it)")
         if p.is_dir() and not p.is_symlink() and not (p / MANIFEST_NAME).is_file() and any(p.iterdir()):
             raise DatasetError(f"{p}: refusing to overwrite a non-empty directory that is not a dataset (no {MANIFEST_NAME})")
         if not p.is_dir() or p.is_symlink():

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 
+from cpjax import cli, io
 from cpjax.progress import Progress
 from cpjax.sim.tasks import vocabulary
 from cpjax.train import checkpoint, data
@@ -24,7 +25,8 @@ METRICS_NAME = "metrics.jsonl"
 
 
 class TrainError(RuntimeError):
-    """Training stopped: a non-finite loss or gradient (the last good checkpoint is kept)."""
+    """Training stopped: a non-finite loss, gradient or update (the last checkpoint, always
+    finite, is kept)."""
 
 
 class TrainResult(NamedTuple):
@@ -41,30 +43,61 @@ def _scalars(m: dict) -> dict:
     return {k: (bool(v) if v.dtype == bool else float(v)) for k, v in m.items()}
 
 
+def check_start(cfg, out_dir, resume: bool) -> dict | None:
+    """Refuse, before any work (demos, compilation), a run that could not start or finish
+    writing: `out_dir` not a writable directory; with `resume`, no checkpoint there, one of
+    another config (`checkpoint.check_config`), or one already past train.steps; without it,
+    a checkpoint already there. Returns the checkpoint's metadata when resuming."""
+    out = cli.check_dir(out_dir, "--out")
+    ckpt = out / CKPT_NAME
+    if not resume:
+        if ckpt.exists():
+            raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
+        return None
+    meta = checkpoint.read_meta(ckpt)
+    checkpoint.check_config(meta, cfg, ckpt)
+    if meta["step"] > cfg.train.steps:
+        raise checkpoint.CheckpointError(f"{ckpt} is at step {meta['step']}, past train.steps={cfg.train.steps}: "
+                                         "set train.steps to at least that to resume it")
+    return meta
+
+
+def _keep_logged_steps(log: Path, last: int) -> None:
+    """metrics.jsonl without the lines of steps after `last` (the checkpoint a run resumes
+    from): the steps a killed run logged after its last checkpoint are trained again."""
+    if not log.exists():
+        return
+    lines = [x for x in log.read_text().splitlines() if x.strip()]
+    kept = [x for x in lines if json.loads(x).get("step", 0) <= last]
+    if len(kept) < len(lines):
+        io.write_text(log, "".join(x + "\n" for x in kept))
+
+
 def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True) -> TrainResult:
     """Train `cfg` on the first train.episodes demos a task in `data_dir` (those after them
     are held out for validation); checkpoints and metrics.jsonl go to `out_dir`.
 
     resume: continue from out_dir/checkpoint (which must come from the same config, but for
     the step count and logging); with the same train.steps the continued run equals an
-    uninterrupted one bit for bit (a larger train.steps stretches the cosine schedule).
-    Raises data.DataError, checkpoint.CheckpointError, TrainError.
+    uninterrupted one bit for bit (a larger train.steps stretches the cosine schedule), and
+    metrics.jsonl keeps one line a logged step. Raises data.DataError,
+    checkpoint.CheckpointError, TrainError.
     """
     out = Path(out_dir)
+    check_start(cfg, out, resume)
     state = init_state(cfg)
     ckpt = out / CKPT_NAME
     vocab = vocabulary()
     if resume:  # the instruction ids it learnt stay its own
         state = checkpoint.restore(ckpt, state, cfg)
         vocab = checkpoint.read_vocab(ckpt) or vocab
-    elif ckpt.exists():
-        raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
     samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, vocab,
                                        episodes=(0, cfg.train.episodes))
     mesh = make_mesh()
     writer = is_writer()  # in a multi-process run, process 0 writes
     if writer:
         out.mkdir(parents=True, exist_ok=True)
+        _keep_logged_steps(out / METRICS_NAME, int(local_value(state.step)))
     state = replicate(state, mesh)
     samples, index = replicate(samples, mesh), replicate(index, mesh)
     step_fn = make_train_step(cfg, mesh, state.params)
@@ -74,6 +107,7 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     bar = Progress(total, "train", start, progress and writer)
     t0 = time.time()
     t_first, last = None, {}
+    saved = start if resume else None  # the step the checkpoint on disk holds
     with (open(out / METRICS_NAME, "a") if writer else contextlib.nullcontext()) as log:
         for i in range(start, total):
             state, metrics = step_fn(state, samples, index)
@@ -81,20 +115,27 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
                 jax.block_until_ready(state.step)
                 t_first = time.time()
             done = i + 1
-            if done % cfg.train.log_every == 0 or done == total:
+            log_now, save_now = done % cfg.train.log_every == 0 or done == total, done % cfg.train.ckpt_every == 0 or done == total
+            if log_now or save_now:
                 last = _scalars(metrics)
-                if not last["finite"]:
+                if not last["finite"]:  # the step kept the last finite state; it is not saved again
                     bar.close()
                     bad = sorted(k for k, v in last.items() if isinstance(v, float) and not math.isfinite(v))
-                    raise TrainError(f"non-finite training step {int(local_value(state.step)) + 1}: {', '.join(bad) or 'loss'} "
-                                     f"= {', '.join(str(last[k]) for k in bad)}; stopped, the last good checkpoint "
-                                     f"is {ckpt if ckpt.exists() else 'none (none was written yet)'}")
+                    what = (", ".join(f"{k} = {last[k]}" for k in bad)
+                            or f"the update (loss {last['total']:.4g} and grad_norm {last['grad_norm']:.4g} finite, "
+                               "the new parameters or optimizer state not)")
+                    kept = (f"{ckpt} holds step {saved}, finite (checkpoints refuse inf and nan)" if saved is not None
+                            else "no checkpoint was written yet")
+                    raise TrainError(f"non-finite training step {int(local_value(state.step)) + 1}: {what}; stopped, {kept}")
+            if log_now:
                 if writer:
-                    log.write(json.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
+                    log.write(io.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
                     log.flush()
                 bar.show(done, f"loss {last['total']:.3f}")
-            if writer and (done % cfg.train.ckpt_every == 0 or done == total):
-                checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg, vocab=vocab)
+            if save_now:
+                if writer:
+                    checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg, vocab=vocab)
+                saved = done
     jax.block_until_ready(state)
     dt = time.time() - t0
     n_after = total - start - 1

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ import jax
 from jax.experimental import multihost_utils
 
 from cpjax import config as cfgmod
-from cpjax import io
+from cpjax import cli, io
 from cpjax.errors import EXIT_DIVERGED, BadInput
 from cpjax.nets import policy
 from cpjax.sim.tasks import get_task, vocabulary
@@ -35,12 +34,13 @@ from cpjax.train.evaluate import evaluate, precompile, progress_line, write_resu
 
 
 def config_of_args(name: str, overrides: list[str]) -> cfgmod.Config:
-    """The preset `name` with `--set` overrides, its tasks checked (BadInput otherwise)."""
+    """The preset `name` with `--set` overrides, validated (`cfgmod.validate`), its tasks
+    known and their instructions within net.text_len; BadInput otherwise. Reads, writes and
+    compiles nothing, so `run` refuses bad input before any work."""
     cfg = cfgmod.apply_overrides(cfgmod.preset(name), overrides)
     if not cfg.train.task_list:
         raise BadInput("no task given: train.tasks needs at least one name")
-    for t in cfg.train.task_list:
-        get_task(t)
+    cfgmod.check_instructions(cfg, [get_task(t) for t in cfg.train.task_list])
     return cfg
 
 
@@ -67,6 +67,10 @@ def run(args) -> int:
     n_demos = cfg.train.episodes + cfg.train.val_episodes  # the held-out ones come last
     data_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(
         tasks, n_demos, cfg.train.demo_seed, cfg.sim)
+    # Everything that would stop the run later is refused now, before demos are made: an
+    # unwritable --out or --data, a --resume of another config, a checkpoint in the way.
+    loop.check_start(cfg, out, args.resume)
+    cli.check_dir(data_dir, "--data")
     counts = {}
 
     def demo_progress(task, n):
@@ -109,7 +113,7 @@ def run(args) -> int:
         report["average_success"] = sum(report["success"].values()) / len(results)
     report["total_seconds"] = round(time.time() - t0, 1)
     if is_writer():
-        print(json.dumps(report))
+        print(io.dumps(report))
     return 0
 
 
@@ -154,7 +158,7 @@ def _validate(params, cfg, data_dir, tasks, out, vocab):
         sys.stderr.write(f"validation skipped: {e}\n")
         return None
     if is_writer():
-        io.write_text(out / "validation.json", json.dumps(val, indent=1, sort_keys=True, allow_nan=False))
+        io.write_text(out / "validation.json", io.dumps(val, indent=1, sort_keys=True))
         print(validate.markdown_table(val))
     keys = ("samples", "translation_mm_median", "within_10mm", "stage1_mm_median", "rotation_within_10deg",
             "gripper_accuracy")

@@ -157,3 +157,47 @@ def test_a_failed_precompile_is_one_line_and_leaves_the_compile_to_evaluate(caps
     done = cf.Future()
     done.set_result((3, 61.04))
     assert _joined(done) == {"programs": 3, "seconds": 61.0}
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory):
+    """A run directory holding a step-0 checkpoint of the default config (no training)."""
+    from cpjax import config as cfgmod
+    from cpjax.train import checkpoint
+    from cpjax.train.state import init_state
+
+    out = tmp_path_factory.mktemp("saved") / "run"
+    cfg = cfgmod.preset("cpu_tiny")
+    checkpoint.save(out / "checkpoint", init_state(cfg), cfg)
+    return out
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--resume", "--set", "train.episodes=5"], "checkpoint made with train.episodes=32, this config has train.episodes=5"),
+    ([], "exists: pass --resume to continue it"),
+    (["--resume", "--set", "net.width=32"], "checkpoint made with net.width=64, this config has net.width=32"),
+])
+def test_a_run_that_cannot_resume_is_refused_before_any_demo(saved_run, extra, needle, capsys, tmp_path):
+    """A --resume of another config, or a new run over an existing checkpoint, used to make the
+    whole demo set first and only then refuse; now nothing is generated."""
+    rc = main(["--out", str(saved_run), "--data", str(tmp_path / "d")] + extra)
+    err = capsys.readouterr().err.strip()
+    assert rc == EXIT_BAD_INPUT and needle in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_an_output_that_is_a_file_is_refused_before_any_demo(capsys, tmp_path):
+    (tmp_path / "out").write_text("not a folder")
+    rc = main(["--out", str(tmp_path / "out"), "--data", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip()
+    assert rc == EXIT_BAD_INPUT and "is a file, not a directory" in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "d").exists()
+
+
+def test_evaluate_refuses_an_unwritable_out_before_its_sweep(saved_run, capsys, tmp_path):
+    """`evaluate --out FILE` used to run the whole sweep and then fail on the write, losing its
+    results; the place is now checked first."""
+    (tmp_path / "results").write_text("a file")
+    assert eval_main(["--ckpt", str(saved_run), "--out", str(tmp_path / "results")]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip()
+    assert "is a file, not a directory" in err and len(err.splitlines()) == 1, err

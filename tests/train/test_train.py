@@ -280,14 +280,24 @@ def test_loop_logs_checkpoints_and_resumes(demos, tmp_path):
     assert [x["step"] for x in lines] == [1, 2] and all(np.isfinite(x["total"]) for x in lines)
     with pytest.raises(checkpoint.CheckpointError, match="--resume"):
         loop.train(cfg, demos, tmp_path, progress=False)
-    more = loop.train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=3)), demos, tmp_path,
-                      resume=True, progress=False)
+    # A run killed after logging step 3 but before checkpointing it: the resumed run trains
+    # step 3 again, and the log keeps one line for it.
+    with open(tmp_path / loop.METRICS_NAME, "a") as f:
+        f.write(json.dumps({"step": 3, "time": 0.0, "total": 1.0}) + "\n")
+    three = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, steps=3))
+    more = loop.train(three, demos, tmp_path, resume=True, progress=False)
     assert more.steps == 1 and int(more.state.step) == 3
+    lines = [json.loads(x) for x in (tmp_path / loop.METRICS_NAME).read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3] and lines[-1]["time"] > 0.0
+    # Resuming with fewer steps than the checkpoint holds is refused, not run "-1 steps".
+    with pytest.raises(checkpoint.CheckpointError, match="at step 3, past train.steps=2"):
+        loop.train(cfg, demos, tmp_path, resume=True, progress=False)
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(demos, tmp_path):
-    # A learning rate of 1e30 (constant after one warm-up step) blows the weights up in step
-    # 2 (LAMB moves each leaf by lr * ||w||), so step 3's loss cannot be finite.
+    # A learning rate of 1e30 (constant after one warm-up step) overflows the weights in step
+    # 2 (LAMB moves each leaf by lr * ||w||): the guard refuses that update (its new parameters
+    # are not finite), keeps step 1's state, and the loop stops.
     cfg = tiny_config(steps=4, lr=1e30, ckpt_every=1)
     with pytest.raises(loop.TrainError, match="non-finite training step"):
         loop.train(cfg, demos, tmp_path / "run", progress=False)
