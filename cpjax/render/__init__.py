@@ -53,6 +53,7 @@ from cpjax.render.heatmap import (
     project_point,
     search,
 )
+from cpjax.render.keypoints import KeypointConfig, Keypoints
 from cpjax.render.views import CHANNELS, NUM_CHANNELS, Views, dynamic_view, pixel_location, render_views, static_views, zoomed_views
 from cpjax.render.zbuffer import BG_DEPTH, BG_FEAT, kernel_offsets, render, splat
 
@@ -64,6 +65,7 @@ __all__ = [
     "to_cube",
     "SIGMA", "PointSearch", "bilinear", "brute_force_search", "candidate_grid", "heatmap_targets",
     "heatmaps_to_point", "project_point", "search",
+    "KeypointConfig", "Keypoints",
     "CHANNELS", "NUM_CHANNELS", "Views", "dynamic_view", "pixel_location", "render_views", "static_views",
     "zoomed_views",
     "BG_DEPTH", "BG_FEAT", "kernel_offsets", "render", "splat",
