@@ -32,7 +32,7 @@ from cpjax.errors import BadInput
 from cpjax.progress import Progress
 from cpjax.schema import CAMERA_NAMES
 from cpjax.sim import dataset, generate, media, raycast, rollout
-from cpjax.sim.tasks import TASKS, get_task, get_tasks
+from cpjax.sim.tasks import TASKS, get_task, get_tasks, vocabulary
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -79,7 +79,7 @@ def cmd_generate(args) -> int:
     tasks, cfg = generate_args(args)
     out = cli.check_out(args.out, args.overwrite)
     meta = {"config": args.config, "overrides": args.set, "seed": args.seed, "episodes": args.episodes,
-            "tasks": [t.name for t in tasks]}
+            "tasks": [t.name for t in tasks], "vocabulary": list(vocabulary())}  # the instructions' words, as tokenised
     total = args.episodes * len(tasks)
     bar = Progress(total, "generate")
     report, t0 = {}, time.time()
