@@ -1,9 +1,14 @@
-"""Command line of the renderer: `python -m cpjax.render show`.
+"""Command line of the renderer: `python -m cpjax.render {show,keypoints}`.
 
   show --task T --seed S --out views.png     the 3 static views, the 3 zoomed views (x4 around
                                              the expert's first keyframe) and the dynamic
                                              view of a simulated scene, side by side: colour
                                              on top, depth below, the keyframe marked (+)
+  keypoints --task T --seed S --out DIR      the geometrically consistent keypoints of the 3
+                                             static views (render/keypoints.py), each drawn
+                                             in its own colour in every view where it is
+                                             valid: DIR/exact.png, DIR/noisy.png and
+                                             DIR/keypoints.json (counts)
 
 Bad input (unknown task, variation out of range, an output that is not a .png, exists without
 --overwrite or cannot be written, a size or fov out of range) prints one line and exits with
@@ -26,6 +31,8 @@ from cpjax import cli, io
 from cpjax import config as cfgmod
 from cpjax import render as rd
 from cpjax.errors import BadInput
+from cpjax.render.keypoints import KeypointConfig
+from cpjax.render.keypoints import keypoints as find_keypoints
 from cpjax.sim import media, raycast
 from cpjax.sim.rollout import sample_episode
 from cpjax.sim.tasks import get_task
@@ -43,6 +50,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", type=cfgmod.number, default=4.0, help="stage-2 zoom (RVT-2: 4)")
     s.add_argument("--fov", type=cfgmod.number, default=90.0, help="dynamic view's field of view, degrees")
     s.add_argument("--overwrite", action="store_true")
+    k = sub.add_parser("keypoints", help="draw the geometrically consistent keypoints of one simulated scene")
+    k.add_argument("--task", required=True)
+    k.add_argument("--seed", type=cfgmod.integer, default=0)
+    k.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
+    k.add_argument("--out", required=True, help="a directory (exact.png, noisy.png, keypoints.json)")
+    k.add_argument("--size", type=cfgmod.integer, default=224, help="view size in pixels (RVT-2: 224)")
+    k.add_argument("--num", type=cfgmod.integer, default=300, help="keypoints a scene (the paper: 300)")
+    k.add_argument("--overwrite", action="store_true")
     return p
 
 
@@ -106,9 +121,56 @@ def cmd_show(args) -> int:
     return 0
 
 
+def _keypoint_colours(m: int) -> np.ndarray:
+    """[m, 3] uint8 RGB colours, far apart in hue, so one keypoint reads as one colour."""
+    hsv = np.stack([(np.arange(m) * 47) % 180, np.full(m, 255), np.full(m, 255)], -1).astype(np.uint8)
+    return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
+
+
+def cmd_keypoints(args) -> int:
+    task = get_task(args.task)
+    cfgmod.check_scene(task, args.seed, args.variation)
+    if not 8 <= args.size <= 1024:
+        raise BadInput(f"--size must be in 8..1024 pixels, got {args.size}")
+    if not 1 <= args.num <= 10_000:
+        raise BadInput(f"--num must be in 1..10000 keypoints, got {args.num}")
+    out = cli.check_out(args.out, args.overwrite)
+    world, st, variation = sample_episode(task, args.seed, args.variation)
+    cams = rd.static_cameras(args.size)
+    modes = {m: KeypointConfig(num=args.num, mode=m) for m in ("exact", "noisy")}
+
+    @jax.jit
+    def draw(d, ep, key):
+        fr = raycast.render(world, d, ep.geom_rgba)
+        # The policy's stage-1 views (train.inputs.views without augmentation).
+        cloud = rd.to_cube(rd.crop(rd.fuse(fr.rgb, fr.depth, fr.K, fr.cam2world, bounds=None)))
+        views = rd.static_views(cloud.xyz, cloud.rgb, cloud.valid, args.size).images
+        return views, {m: find_keypoints(key, views, cams, c) for m, c in modes.items()}
+
+    views, found = jax.tree.map(np.asarray, draw(st.d, st.ep, jax.random.PRNGKey(args.seed)))
+    rgb = (np.clip(views[..., 3:6], 0.0, 1.0) * 255).round().astype(np.uint8)
+    colours = _keypoint_colours(args.num)
+    report = {}
+    with io.atomic_dir(out) as tmp:
+        for mode, kp in found.items():
+            sheet = rgb.copy()
+            for v in range(sheet.shape[0]):
+                for i in np.flatnonzero(kp.valid[v]):
+                    u, r = kp.uv[v, i]
+                    cv2.circle(sheet[v], (int(round(u)), int(round(r))), max(1, args.size // 100),
+                               tuple(int(c) for c in colours[i]), -1)
+            names = [f"{n} ({int(kp.valid[v].sum())} valid)" for v, n in enumerate(rd.STATIC_VIEWS)]
+            media.write_png(tmp / f"{mode}.png", media.contact_sheet(sheet, names=names, scale=1))
+            report[mode] = {"in_every_view": int(kp.count), "valid_per_view": [int(x) for x in kp.valid.sum(-1)]}
+        io.write_text(tmp / "keypoints.json", io.dumps({"task": task.name, "seed": args.seed, "variation": variation,
+                                                         "size": args.size, "num": args.num, **report}, indent=1))
+    print(io.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation, **report}))
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    return cli.run({"show": cmd_show}[args.cmd], args)
+    return cli.run({"show": cmd_show, "keypoints": cmd_keypoints}[args.cmd], args)
 
 
 if __name__ == "__main__":

@@ -50,3 +50,21 @@ def test_existing_output_refused_unless_overwrite(tmp_path, capsys):
     out.write_bytes(b"mine")
     rc, _, err = _run(capsys, ["show", "--task", "push_buttons", "--out", str(out)])
     assert rc == 2 and "exists; pass --overwrite" in err and out.read_bytes() == b"mine"
+
+
+def test_keypoints_draws_each_mode_and_counts_them(tmp_path, capsys):
+    """The keypoint picture of a scene: one sheet of the 3 static views a mode, and counts that
+    agree with it (a keypoint valid in every view is valid in each, so no view has fewer)."""
+    out = tmp_path / "kp"
+    rc, stdout, _ = _run(capsys, ["keypoints", "--task", "push_buttons", "--seed", "0", "--size", "64",
+                                  "--num", "50", "--out", str(out)])
+    assert rc == 0
+    rep = json.loads(stdout.strip().splitlines()[-1])
+    assert sorted(os.listdir(out)) == ["exact.png", "keypoints.json", "noisy.png"]
+    for mode in ("exact", "noisy"):
+        counts = rep[mode]
+        assert 0 < counts["in_every_view"] <= 50 and min(counts["valid_per_view"]) >= counts["in_every_view"]
+        assert cv2.imread(str(out / f"{mode}.png")).shape[1] == 3 * 64
+    assert json.loads((out / "keypoints.json").read_text())["exact"] == rep["exact"]
+    rc, _, err = _run(capsys, ["keypoints", "--task", "push_buttons", "--num", "0", "--out", str(tmp_path / "k2")])
+    assert rc == 2 and "--num must be in" in err and not (tmp_path / "k2").exists()
