@@ -41,23 +41,23 @@ from cpjax.sim.tasks import get_task
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m cpjax.render", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
-    s = sub.add_parser("show", help="draw the virtual views of one simulated scene")
-    s.add_argument("--task", required=True)
-    s.add_argument("--seed", type=cfgmod.integer, default=0)
-    s.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
-    s.add_argument("--out", required=True, help="a .png file")
-    s.add_argument("--size", type=cfgmod.integer, default=224, help="view size in pixels (RVT-2: 224)")
+
+    def scene_command(name, help, out):  # one simulated scene drawn at one view size
+        c = sub.add_parser(name, help=help)
+        c.add_argument("--task", required=True)
+        c.add_argument("--seed", type=cfgmod.integer, default=0)
+        c.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
+        c.add_argument("--out", required=True, help=out)
+        c.add_argument("--size", type=cfgmod.integer, default=224, help="view size in pixels (RVT-2: 224)")
+        c.add_argument("--overwrite", action="store_true")
+        return c
+
+    s = scene_command("show", "draw the virtual views of one simulated scene", "a .png file")
     s.add_argument("--scale", type=cfgmod.number, default=4.0, help="stage-2 zoom (RVT-2: 4)")
     s.add_argument("--fov", type=cfgmod.number, default=90.0, help="dynamic view's field of view, degrees")
-    s.add_argument("--overwrite", action="store_true")
-    k = sub.add_parser("keypoints", help="draw the geometrically consistent keypoints of one simulated scene")
-    k.add_argument("--task", required=True)
-    k.add_argument("--seed", type=cfgmod.integer, default=0)
-    k.add_argument("--variation", type=cfgmod.integer, default=None, help="default: drawn from the seed")
-    k.add_argument("--out", required=True, help="a directory (exact.png, noisy.png, keypoints.json)")
-    k.add_argument("--size", type=cfgmod.integer, default=224, help="view size in pixels (RVT-2: 224)")
+    k = scene_command("keypoints", "draw the geometrically consistent keypoints of one simulated scene",
+                      "a directory (exact.png, noisy.png, keypoints.json)")
     k.add_argument("--num", type=cfgmod.integer, default=300, help="keypoints a scene (the paper: 300)")
-    k.add_argument("--overwrite", action="store_true")
     return p
 
 
