@@ -17,6 +17,8 @@
 #     on the same machine (A/B comparisons; about 260 s a run once the first has compiled). Each
 #     run comes back as NAME.log (its stdout) and NAME.json (results, validation, language_use
 #     and metrics).
+#   cgccost: the train step with L_cgc against without (benchmarks/cgc_cost.py) at each CGC_CONFIGS size (default
+#     gpu_small and paper, batch CGC_BATCH=64) -> cgc_cost_CONFIG.json;
 #   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
@@ -62,9 +64,14 @@ for job in "$@"; do
                 # Whether the policy reads its instruction (benchmarks/language_use.py; about a minute).
                 data=$(tail -n 1 "$OUT/$n.log" | python3 -c "import json, sys; print(json.load(sys.stdin)['data'])" 2>/dev/null) &&
                   timeout "${LANG_TIMEOUT:-120}" python3 benchmarks/language_use.py --ckpt "$OUT/$n" --data "$data" 2>&1 | grep -v -i warp | grep -v "^  keyframe"
+                # Cross-view keypoint retrieval of its features on the held-out demos (cpjax.train.retrieval).
+                [ -n "${data:-}" ] && timeout "${RETRIEVAL_TIMEOUT:-90}" python3 -m cpjax.train.retrieval --ckpt "$OUT/$n" --data "$data" \
+                  2>/dev/null | tail -n 1 > "$OUT/$n/retrieval.json"
                 # At most 8 files come back: a run's results, validation and metrics go into one $OUT/NAME.json.
                 python3 benchmarks/_pack_run.py "$OUT/$n" && rm -rf "$OUT/$n"; tail -c 2000 /tmp/$n.err
               done ;;
+    cgccost) for c in ${CGC_CONFIGS:-gpu_small paper}; do timeout "${CGC_TIMEOUT:-200}" python3 benchmarks/cgc_cost.py --config $c \
+               --batch "${CGC_BATCH:-64}" --iters 10 --out "$OUT/cgc_cost_$c.json" 2>&1 | grep -v -i warp | tail -4; done ;;
     keepcache) if [ ! -d "$CACHE" ]; then echo "compilation cache: none at $CACHE (the jobs run wrote none)"; continue; fi
                tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)
                if [ "$size" -le $((30 << 20)) ]; then split -b 15m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi

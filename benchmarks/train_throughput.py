@@ -290,7 +290,7 @@ def main(argv=None):
     dev = jax.devices()[0]
     res = {"device": dev.device_kind, "devices": jax.device_count(), "jax": jax.__version__, "config": cfg.name,
            "net": dataclasses.asdict(cfg.net), "lamb_8bit": cfg.train.lamb_8bit,
-           "params": policy.num_params(policy.init_policy(jax.random.PRNGKey(0), cfg.net))}
+           "params": policy.num_params(policy.init_policy(jax.random.PRNGKey(0), cfg.net, cfgmod.cgc_stages(cfg)))}
     flops = forward_flops(cfg)
     res["analytic_forward_flops_per_sample"] = flops
     peak = peak_flops(dev.device_kind)

@@ -46,6 +46,17 @@ class TrainConfig:
     aug_yaw: float = 45.0  # degrees (RVT-2)
     fold_yaw: bool = True  # fold augmented yaws by each task's symmetry (Task.yaw_symmetry)
     stage2_noise: float = 0.05  # cube units of uniform noise on stage 2's centre while training (RVT-2)
+    # L_cgc (variants trained with it, CGC_VARIANTS; the paper's appendix table for lambda,
+    # tau, zeta and M). zeta is in view units: the cube frame's at stage 1 (0.1 = 5 cm, the
+    # 1 m cube spanning 2 units), zoom times that at stage 2, whose views span a quarter of it
+    # (docs/policy.md#cross-view-geometric-consistency says why).
+    cgc_weight: float = 1.0  # lambda in L = L_action + lambda L_cgc
+    cgc_tau: float = 0.01  # SmoothAP's sigmoid temperature
+    cgc_zeta: float = 0.1  # keypoints farther apart than this are negatives
+    cgc_keypoints: int = 300  # M, keypoints a sample and stage
+    cgc_nms_radius: int = 4  # pixels of view 1 between keypoints
+    cgc_stage2: bool = False  # also on stage 2's zoomed views
+    cgc_noisy: bool = False  # keypoints from perturbed depth and cameras (render.keypoints' noisy mode)
     log_every: int = 10
     ckpt_every: int = 100
 
@@ -71,14 +82,21 @@ class EvalConfig:
 @dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "cpu_tiny"
-    variant: str = "A"  # the paper's ablation: A = RVT-2, static views only
+    variant: str = "A"  # the paper's ablation: A = RVT-2, static views only; B = A + L_cgc
     sim: SimConfig = SimConfig()
     net: NetConfig = NetConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
 
 
-VARIANTS = ("A",)  # B-F arrive with the dynamic-view stream and L_cgc
+VARIANTS = ("A", "B")  # C-F arrive with the dynamic-view stream
+CGC_VARIANTS = ("B",)  # those trained with L_cgc (F too, once it exists)
+
+
+def cgc_stages(cfg: "Config") -> tuple[bool, bool]:
+    """Which stages (1, 2) train with L_cgc, and so have its feature conv, under cfg."""
+    on = cfg.variant in CGC_VARIANTS
+    return on, on and cfg.train.cgc_stage2
 
 PRESETS = {
     "cpu_tiny": Config(
@@ -217,6 +235,11 @@ RANGES = {
     "train.aug_translation": Range(0.0),
     "train.aug_yaw": Range(0.0, 180.0, why="degrees either way; 180 already covers every yaw"),
     "train.stage2_noise": Range(0.0),
+    "train.cgc_weight": Range(0.0),  # 0: the term is computed and logged but does not train
+    "train.cgc_tau": POSITIVE,  # divided by
+    "train.cgc_zeta": Range(0.0),
+    "train.cgc_keypoints": COUNT,
+    "train.cgc_nms_radius": COUNT,
     "train.log_every": COUNT,  # step % log_every
     "train.ckpt_every": COUNT,  # step % ckpt_every
     "eval.episodes": EPISODES,
@@ -312,6 +335,10 @@ def validate(cfg: Config) -> Config:
             out = RANGES.get(path, Range()).refusal(value)
             if out:
                 raise _bad(path, value, f"{out[0]}: {out[1]}" if out[1] else out[0])
+    for name in ("cgc_stage2", "cgc_noisy"):  # switches of a term variant A does not have: say so, not ignore them
+        if getattr(cfg.train, name) and cfg.variant not in CGC_VARIANTS:
+            raise ConfigError(f"'train.{name}' is on but variant {cfg.variant} trains no L_cgc "
+                              f"(variants with it: {', '.join(CGC_VARIANTS)})")
     if cfg.net.image_size % cfg.net.patch:
         raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
     if cfg.net.width % cfg.net.heads:

@@ -100,7 +100,9 @@ def test_every_field_has_a_rule():
     ("net.image_size=50", "50 is not a multiple of net.patch=8"),
     ("net.width=66", "66 is not a multiple of net.heads=4"),
     ("sim.control.record_every=7", "'sim.control.record_every': 7 must divide arm_steps=100"),
-    ("variant=B", "unknown variant 'B'"),
+    ("variant=C", "unknown variant 'C'; implemented variants: A, B"),
+    ("train.cgc_stage2=true", "'train.cgc_stage2' is on but variant A trains no L_cgc (variants with it: B)"),
+    ("train.cgc_tau=0", "'train.cgc_tau': 0.0 (must be > 0.0)"),
     ("net.attention=fast", "'net.attention': 'fast' (one of"),
     ("train.lr", "malformed override 'train.lr': expected section.field=value"),
 ])

@@ -83,6 +83,24 @@ def smooth_ap(
     return APResult(value=value, has_valid=n_valid > 0)
 
 
+def cycle_ap(
+    feats: jax.Array,
+    points: jax.Array,
+    valid: jax.Array,
+    tau: float = 0.01,
+    zeta: float = 0.1,
+) -> APResult:
+    """SmoothAP(v_p -> v_(p+1) mod N) of every pair of the closed loop, the parts of L_cgc.
+
+    feats (N, M, D), points (M, 3), valid (N, M) as `cgc_loss` takes them. Returns APResult
+    with value [N] (pair p is v_p -> v_(p+1 mod N), over the keypoints valid in both) and
+    has_valid [N].
+    """
+    nxt = jnp.roll(jnp.arange(feats.shape[0]), -1)  # [N]: p -> (p + 1) mod N
+    pair_valid = valid & valid[nxt]  # [N, M]
+    return jax.vmap(smooth_ap, in_axes=(0, 0, None, 0, None, None))(feats, feats[nxt], points, pair_valid, tau, zeta)
+
+
 def cgc_loss(
     feats: jax.Array,
     points: jax.Array,
@@ -101,11 +119,7 @@ def cgc_loss(
     valid keypoint, so an empty pair does not pull the loss up to 1; with none at all the loss
     is 0 (no gradient) and has_valid is False. For a batch, vmap and weight by has_valid.
     """
-    nxt = jnp.roll(jnp.arange(feats.shape[0]), -1)  # [N]: p -> (p + 1) mod N
-    pair_valid = valid & valid[nxt]  # [N, M]
-    per_pair = jax.vmap(smooth_ap, in_axes=(0, 0, None, 0, None, None))(
-        feats, feats[nxt], points, pair_valid, tau, zeta
-    )
+    per_pair = cycle_ap(feats, points, valid, tau, zeta)
     w = per_pair.has_valid.astype(jnp.float32)  # [N]
     n_pairs = jnp.sum(w)
     mean_ap = jnp.sum(w * per_pair.value) / jnp.maximum(n_pairs, 1.0)

@@ -258,7 +258,10 @@ def convex_upsample(values: jax.Array, mask_logits: jax.Array, ratio: int) -> ja
 
 def stacked_flags(tree):
     """The params' tree with True on every leaf of a `Block` (stacked along axis 0) and False
-    elsewhere: LAMB's `stacked` argument, for per-layer trust ratios."""
+    elsewhere: LAMB's `stacked` argument, for per-layer trust ratios. None (an absent
+    subtree, e.g. a variant's missing L_cgc conv) stays None."""
+    if tree is None:
+        return None
     if isinstance(tree, Block):
         return jax.tree.map(lambda _: True, tree)
     if isinstance(tree, tuple) and hasattr(tree, "_fields"):

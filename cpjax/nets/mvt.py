@@ -5,7 +5,11 @@ patch tokens (a 1x1 conv, a p x p stride-p conv, proprioception concatenated to 
 go through within-view attention (each view alone), then joint attention over the language
 tokens and all views' tokens, and come out as
 - one translation heatmap a view, [B, V, S, S] logits, by convex upsampling of the tokens;
-- a coarse feature map a view, [B, V, S/p, S/p, F], that the action heads pool.
+- a coarse feature map a view, [B, V, S/p, S/p, F], that the action heads pool;
+- the encoder's output, [B, V, S/p, S/p, D]: the joint transformer's tokens of each view,
+  layer-normed and laid on its patch grid, the one tensor both the decoder (convex upsampling
+  of the heatmap) and the heads' feature projection read. It is the paper's "RVT Encoder"
+  output, after which L_cgc's trainable 3x3 conv sits (`cpjax.nets.policy.keypoint_features`).
 """
 
 from __future__ import annotations
@@ -137,6 +141,7 @@ def init_mvt(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> MVTParams:
 class MVTOut(NamedTuple):
     heatmap: jax.Array  # [B, V, S, S] float32 logits
     feats: jax.Array  # [B, V, S/p, S/p, C] coarse features for the heads
+    encoded: jax.Array  # [B, V, S/p, S/p, D] the encoder's output (module docstring), cfg.dtype
 
 
 def _stem(p: MVTParams, x: jax.Array, patch: int) -> jax.Array:
@@ -192,4 +197,4 @@ def mvt(p: MVTParams, views: jax.Array, proprio: jax.Array, lang: jax.Array, lan
         wts = 0.1 * layers.conv(p.mask2, jax.nn.gelu(layers.conv(p.mask1, x)))  # RVT-2's mask scale 0.1
         heat = layers.convex_upsample(low, wts, cfg.patch)  # [B*V, S, S, 1]
     feats = layers.linear(p.feat, x).reshape(b, v, g, g, -1)
-    return MVTOut(heat.reshape(b, v, s, s).astype(jnp.float32), feats)
+    return MVTOut(heat.reshape(b, v, s, s).astype(jnp.float32), feats, x.reshape(b, v, g, g, -1))

@@ -9,6 +9,11 @@ encoder and the action heads, joined to the point-cloud renderer.
 Stage 1 predicts translation only. While training, stage 2 is centred on the true point plus
 uniform noise (RVT-2) and its local features are read at the true point; at inference both
 come from the predictions. Everything is written for a batch [B, ...] of one sample each.
+
+Variants trained with L_cgc (the paper's B) add a trainable 3x3 conv on a stage's encoder
+output (`mvt.MVTOut.encoded`) whose features, sampled bilinearly at the keypoints, only L_cgc
+reads (`keypoint_features`): the action heads never see them, so inference skips the conv and
+a B checkpoint evaluates as an A one does (`for_inference`).
 """
 
 from __future__ import annotations
@@ -36,16 +41,32 @@ class PolicyParams(NamedTuple):
     stage1: mvt.MVTParams
     stage2: mvt.MVTParams
     heads: headlib.HeadParams
+    # L_cgc's 3x3 feature conv (D -> D) on each stage's encoder output; None where the variant
+    # trains no L_cgc at that stage (None is an empty subtree: no leaf, nothing checkpointed).
+    cgc1: layers.Conv | None = None
+    cgc2: layers.Conv | None = None
 
 
-def init_policy(key: jax.Array, cfg: NetConfig) -> PolicyParams:
+def init_policy(key: jax.Array, cfg: NetConfig, cgc: tuple[bool, bool] = (False, False)) -> PolicyParams:
+    """Fresh parameters; `cgc` says which stages get L_cgc's feature conv (stage 1, stage 2).
+    The other parameters do not depend on `cgc`: variants A and B start from the same ones."""
     k_text, k1, k2, k_heads = jax.random.split(key, 4)
+    c = cfg.width
+    conv = lambda i: layers.init_conv(jax.random.fold_in(key, 1000 + i), 3, c, c) if cgc[i] else None  # noqa: E731
     return PolicyParams(
         text=text.init_text(k_text, cfg.text_vocab, cfg.text_len, cfg.width, cfg.text_depth, cfg.heads),
         stage1=mvt.init_mvt(k1, cfg, N_VIEWS),
         stage2=mvt.init_mvt(k2, cfg, N_VIEWS),
         heads=headlib.init_heads(k_heads, cfg, N_VIEWS),
+        cgc1=conv(0),
+        cgc2=conv(1),
     )
+
+
+def for_inference(params: PolicyParams) -> PolicyParams:
+    """The parameters inference reads: without L_cgc's feature convs, so that evaluation of
+    every variant runs the same programs."""
+    return params._replace(cgc1=None, cgc2=None)
 
 
 def num_params(params) -> int:
@@ -104,16 +125,45 @@ def encode(params: PolicyParams, tokens: jax.Array, mask: jax.Array, cfg: NetCon
     return text.encode_text(params.text, tokens, mask, cfg.heads, cfg.dtype, cfg.attention)
 
 
+def sample_features(fmap: jax.Array, uv: jax.Array, patch: int) -> jax.Array:
+    """A coarse map fmap [B, V, g, g, D] read bilinearly (`heads.bilinear`, clamped at the
+    border) at uv [B, V, M, 2], full-resolution pixels (column, row) of views of g * patch
+    pixels: float32 [B, V, M, D]."""
+    grid_uv = (uv.astype(jnp.float32) + 0.5) / patch - 0.5  # full-resolution pixel -> token grid
+    sample = jax.vmap(jax.vmap(jax.vmap(headlib.bilinear, (None, 0))))  # over B, V, then M
+    return sample(fmap.astype(jnp.float32), grid_uv)
+
+
+def keypoint_features(conv: layers.Conv, encoded: jax.Array, uv: jax.Array, patch: int) -> jax.Array:
+    """L_cgc's features of keypoints: the 3x3 `conv` over each view's encoder output
+    encoded [B, V, g, g, D] (padding SAME), sampled at uv [B, V, M, 2] (`sample_features`).
+    Returns float32 [B, V, M, D].
+
+    The conv refines the token grid (14 pixels a token at the paper's sizes) by mixing each
+    token with its neighbours (the paper, after You et al. 2025); bilinear sampling then reads
+    a feature between token centres, so keypoints in one token still differ."""
+    b, v, g, _, d = encoded.shape
+    f = layers.conv(layers.cast(conv, encoded.dtype), encoded.reshape(b * v, g, g, d)).reshape(b, v, g, g, d)
+    return sample_features(f, uv, patch)
+
+
 class TrainOut(NamedTuple):
     heat1: jax.Array  # [B, 3, S, S] logits
     heat2: jax.Array  # [B, 3, S, S]
     head: headlib.HeadOut
+    kfeat1: jax.Array | None = None  # [B, 3, M, D] L_cgc's keypoint features of stage 1 (given kuv1)
+    kfeat2: jax.Array | None = None  # [B, 3, M, D] and of stage 2 (given kuv2)
 
 
 def forward_train(params: PolicyParams, views1, views2, proprio, tokens, mask, uv2, rot_bins,
-                  cfg: NetConfig) -> TrainOut:
+                  cfg: NetConfig, kuv1=None, kuv2=None) -> TrainOut:
     """Both stages with teacher forcing. views [B, 3, S, S, 10]; uv2 [B, 3, 2] the true point's
-    pixels in stage 2's views; rot_bins [B, 3] the true bins; proprio as `proprio_input` takes it."""
+    pixels in stage 2's views; rot_bins [B, 3] the true bins; proprio as `proprio_input` takes it.
+    kuv1, kuv2: [B, 3, M, 2] keypoints' pixels in each stage's views, or None; given one, the
+    stage's L_cgc conv (params.cgc1 / cgc2) gives their features (`keypoint_features`)."""
+    for name, kuv in (("cgc1", kuv1), ("cgc2", kuv2)):
+        if kuv is not None and getattr(params, name) is None:
+            raise ValueError(f"keypoints given for {name} but the parameters have no {name} conv (variant without L_cgc)")
     proprio = proprio_input(proprio, cfg)
     # The named scopes label the profiler's kernels (benchmarks/train_throughput.py --profile).
     with jax.named_scope("text"):
@@ -125,7 +175,10 @@ def forward_train(params: PolicyParams, views1, views2, proprio, tokens, mask, u
     with jax.named_scope("heads"):
         pooled = headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch)
         head = headlib.heads(params.heads, pooled, cfg, rot_bins)
-    return TrainOut(o1.heatmap, o2.heatmap, head)
+    with jax.named_scope("cgc_features"):
+        kf1 = None if kuv1 is None else keypoint_features(params.cgc1, o1.encoded, kuv1, cfg.patch)
+        kf2 = None if kuv2 is None else keypoint_features(params.cgc2, o2.encoded, kuv2, cfg.patch)
+    return TrainOut(o1.heatmap, o2.heatmap, head, kf1, kf2)
 
 
 def _point(cams, heat):
@@ -161,5 +214,6 @@ def infer(params: PolicyParams, views: Views, proprio: jax.Array, tokens: jax.Ar
     return Inference(action, cl.denormalise(p1))
 
 
-__all__ = ["Inference", "PolicyParams", "TrainOut", "Views", "decay_mask", "encode", "forward_train", "infer",
-           "init_policy", "num_params", "proprio_input", "stage1_views", "stage2_views"]
+__all__ = ["Inference", "PolicyParams", "TrainOut", "Views", "decay_mask", "encode", "for_inference", "forward_train",
+           "infer", "init_policy", "keypoint_features", "num_params", "proprio_input", "sample_features", "stage1_views",
+           "stage2_views"]

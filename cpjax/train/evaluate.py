@@ -28,7 +28,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 from cpjax import cli, io
 from cpjax import config as cfgmod
 from cpjax._compile import compile_missing, live_programs, program_groups
-from cpjax.nets import text
+from cpjax.nets import policy, text
 from cpjax.schema import CAMERA_NAMES
 from cpjax.sim import media, rollout
 from cpjax.sim.generate import episode_keys
@@ -158,7 +158,8 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
     {program key: its lowerer} (the key: the jitted program and its argument signature)."""
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    params = jax.tree.map(lambda x: _place(x, rep), params)
+    # Without L_cgc's convs, which inference never reads: every variant's sweeps are the same programs.
+    params = jax.tree.map(lambda x: _place(x, rep), policy.for_inference(params))
     e = episodes * seeds
     e_pad = -(-e // mesh.size) * mesh.size  # whole slices per device; the padding repeats episode 0
     inputs, lowerers = [], {}

@@ -131,7 +131,8 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
                 if writer:
                     log.write(io.dumps({"step": done, "time": round(time.time() - t0, 3), **last}) + "\n")
                     log.flush()
-                bar.show(done, f"loss {last['total']:.3f}")
+                bar.show(done, f"loss {last['total']:.3f}" + (f" cgc {last['cgc']:.3f} kp {last['cgc1_keypoints']:.0f}"
+                                                               if "cgc" in last else ""))
             if save_now:
                 if writer:
                     checkpoint.save(ckpt, jax.tree.map(local_value, state), cfg, vocab=vocab)

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from cpjax import config as cfgmod
 from cpjax import optim
 from cpjax.nets import layers, policy
 
@@ -37,7 +38,7 @@ def init_state(cfg) -> TrainState:
     """A fresh state of `cfg`: parameters from train.seed, LAMB's zero moments, step 0."""
     key = jax.random.PRNGKey(cfg.train.seed)
     key, k_init = jax.random.split(key)
-    params = policy.init_policy(k_init, cfg.net)
+    params = policy.init_policy(k_init, cfg.net, cfgmod.cgc_stages(cfg))
     opt = make_optimizer(cfg, params)
     return TrainState(params, opt.init(params), jnp.zeros((), jnp.int32), key)
 

@@ -1,5 +1,6 @@
 """The one jitted train step: draw a batch, build its views (augmented), run both stages, take
-the action loss, and update with LAMB.
+the action loss (and, for variants trained with it, L_cgc over keypoints of the views the step
+rendered), and update with LAMB.
 
 `train_step(state, samples, index) -> (state, metrics)` is pure: the batch is drawn from the
 state's key, so the same state gives the same next state bit for bit (what exact resume
@@ -17,13 +18,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from cpjax import config as cfgmod
 from cpjax import geometry as geo
 from cpjax import optim
-from cpjax.losses import ActionLogits, ActionTargets, action_loss, soft_cross_entropy
+from cpjax.losses import ActionLogits, ActionTargets, action_loss, cycle_ap, soft_cross_entropy
 from cpjax.nets import policy
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
+from cpjax.render import keypoints as kplib
 from cpjax.schema import Sample, action_parts
 from cpjax.train import data, inputs
 from cpjax.train.distributed import batch_sharding
@@ -42,11 +45,25 @@ class Prepared(NamedTuple):
     gripper: jax.Array  # int32 [B]
     collision: jax.Array  # int32 [B]
     proprio: jax.Array  # [B, PROPRIO_SIZE] the samples' proprioception, its hand pose moved with the scene
+    kp1: kplib.Keypoints | None = None  # L_cgc's keypoints of views1 (variants with it), else None
+    kp2: kplib.Keypoints | None = None  # and of views2 (train.cgc_stage2)
+
+
+def keypoint_config(cfg) -> kplib.KeypointConfig:
+    """The keypoints L_cgc trains on (cfg.train's cgc_ fields). Candidates are view 1's pixels
+    co-visible in at least one other view (require_all False), each keypoint valid in the views
+    that see it: L_cgc's pair (p, p + 1) ranks the keypoints valid in both, and the three
+    axis-aligned views see few points all at once (25 of 300 on push_buttons at 224 px,
+    docs/policy.md)."""
+    t = cfg.train
+    return kplib.KeypointConfig(num=t.cgc_keypoints, nms_radius=t.cgc_nms_radius, require_all=False,
+                                mode="noisy" if t.cgc_noisy else "exact")
 
 
 def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True) -> Prepared:
     """One sample (vmap this): its views (`inputs.views`, augmented when `train`), stage 2's
-    views about the (noisy, when `train`) true point, and the targets."""
+    views about the (noisy, when `train`) true point, the targets and, for a variant trained
+    with L_cgc, the keypoints of those views (computed here, from the views as augmented)."""
     net, t = cfg.net, cfg.train
     k_aug, k_noise = jax.random.split(key)
     inp = inputs.views(s.obs, cfg, k_aug if train else None, action=s.action, task=s.task)
@@ -56,23 +73,67 @@ def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True) -> Prepared:
     noise = jax.random.uniform(k_noise, (3,), minval=-t.stage2_noise, maxval=t.stage2_noise) if train else 0.0
     cams2, views2 = policy.stage2_views(inp.views.cloud, point + noise, net)
     uv2 = hmlib.project_point(cams2, point)[0]
+    on1, on2 = cfgmod.cgc_stages(cfg)
+    k_kp1, k_kp2 = jax.random.split(jax.random.fold_in(key, 1))
+    with jax.named_scope("keypoints"):
+        kp1 = kplib.keypoints(k_kp1, inp.views.images, cams1, keypoint_config(cfg)) if on1 else None
+        kp2 = kplib.keypoints(k_kp2, views2, cams2, keypoint_config(cfg)) if on2 else None
     return Prepared(inp.views.images, views2, hmlib.heatmap_targets(cams1, point), hmlib.heatmap_targets(cams2, point),
                     uv2, geo.quat_to_euler_bins(a.quat, net.rot_bins), (a.gripper_open[0] > 0.5).astype(jnp.int32),
-                    (a.ignore_collision[0] > 0.5).astype(jnp.int32), inp.proprio)
+                    (a.ignore_collision[0] > 0.5).astype(jnp.int32), inp.proprio, kp1, kp2)
+
+
+def cgc_term(feats: jax.Array, kp: kplib.Keypoints, scale: float, cfg, prefix: str):
+    """L_cgc of a batch at one stage and its parts: feats [B, 3, M, D] (`policy.keypoint_features`),
+    kp the batch's keypoints, `scale` the stage's view units a cube unit (1, or net.zoom at
+    stage 2: zeta is measured in the frame the stage's views are drawn in).
+
+    Each sample's L_cgc is 1 - the mean SmoothAP of its view pairs that hold a keypoint (valid
+    in both views); the batch's is the mean over the samples that have one (`has_valid`), 0
+    with none. Metrics: the loss, each pair's mean AP over the samples where it is defined
+    (`{prefix}_ap12` for views 1 -> 2, ..., `_ap31` closing the loop; 0 where none is), the
+    keypoints a sample (valid in view 1) and those valid in all three views."""
+    t = cfg.train
+    ap = jax.vmap(lambda f, p, v: cycle_ap(f, p * scale, v, t.cgc_tau, t.cgc_zeta))(feats, kp.points, kp.valid)
+    w = ap.has_valid.astype(jnp.float32)  # [B, 3]
+    per_sample = jnp.sum(w * ap.value, 1) / jnp.maximum(jnp.sum(w, 1), 1.0)  # mean AP of its pairs
+    has = jnp.any(ap.has_valid, 1).astype(jnp.float32)  # [B]
+    loss = jnp.sum(has * (1.0 - per_sample)) / jnp.maximum(jnp.sum(has), 1.0)
+    pair_ap = jnp.sum(w * ap.value, 0) / jnp.maximum(jnp.sum(w, 0), 1.0)  # [3]
+    metrics = {prefix: loss, f"{prefix}_keypoints": jnp.mean(jnp.sum(kp.valid[:, 0], -1).astype(jnp.float32)),
+               f"{prefix}_covisible": jnp.mean(kp.count.astype(jnp.float32))}
+    for p, name in enumerate(("ap12", "ap23", "ap31")):
+        metrics[f"{prefix}_{name}"] = pair_ap[p]
+    return loss, metrics
 
 
 def loss_fn(params, batch: Sample, prep: Prepared, cfg):
-    """Stage 1's heatmap CE + stage 2's action loss (heatmaps, rotation, gripper, collision)."""
+    """L_action (stage 1's heatmap CE + stage 2's action loss: heatmaps, rotation, gripper,
+    collision), plus train.cgc_weight x L_cgc for a variant trained with it (the mean of the
+    stages' terms, `cgc_term`). Metrics: every part, "action" and "total"."""
+    kuv1 = None if prep.kp1 is None else prep.kp1.uv
+    kuv2 = None if prep.kp2 is None else prep.kp2.uv
     out = policy.forward_train(params, prep.views1, prep.views2, prep.proprio, batch.tokens, batch.token_mask,
-                               prep.uv2, prep.rot_bins, cfg.net)
+                               prep.uv2, prep.rot_bins, cfg.net, kuv1, kuv2)
     b, v = out.heat1.shape[:2]
     trans1 = jnp.mean(soft_cross_entropy(out.heat1.reshape(b, v, -1), prep.targets1.reshape(b, v, -1)))
     loss2, metrics = action_loss(
         ActionLogits(out.heat2, out.head.rot, out.head.gripper, out.head.collision),
         ActionTargets(prep.targets2, prep.rot_bins, prep.gripper, prep.collision))
     metrics = {"trans1": trans1, **{("trans2" if k == "trans" else k): x for k, x in metrics.items()}}
-    metrics["total"] = loss2 + trans1
-    return loss2 + trans1, metrics
+    total = loss2 + trans1
+    metrics["action"] = total
+    terms = []
+    for feats, kp, scale, prefix in ((out.kfeat1, prep.kp1, 1.0, "cgc1"), (out.kfeat2, prep.kp2, cfg.net.zoom, "cgc2")):
+        if feats is not None:
+            term, m = cgc_term(feats, kp, scale, cfg, prefix)
+            terms.append(term)
+            metrics.update(m)
+    if terms:
+        metrics["cgc"] = sum(terms) / len(terms)
+        total = total + cfg.train.cgc_weight * metrics["cgc"]
+    metrics["total"] = total
+    return total, metrics
 
 
 def all_finite(tree) -> jax.Array:
@@ -114,4 +175,4 @@ def make_train_step(cfg, mesh, params):
     return jax.jit(step, donate_argnums=(0,))
 
 
-__all__ = ["Prepared", "all_finite", "loss_fn", "make_train_step", "prepare_one"]
+__all__ = ["Prepared", "all_finite", "cgc_term", "keypoint_config", "loss_fn", "make_train_step", "prepare_one"]

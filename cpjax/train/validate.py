@@ -49,7 +49,7 @@ def predict(params, samples: Sample, cfg, batch: int = 64, mesh=None) -> policy.
     (rounded up to a multiple of the device count) split over the devices of `mesh`."""
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
-    params = jax.tree.map(lambda x: global_array(local_value(x), rep), params)
+    params = jax.tree.map(lambda x: global_array(local_value(x), rep), policy.for_inference(params))
     n = int(samples.action.shape[0])
     b = -(-min(batch, max(n, 1)) // mesh.size) * mesh.size
     fn = _infer_fn(cfg)
