@@ -24,7 +24,7 @@ from cpjax.render import keypoints as kplib
 from cpjax.train import checkpoint, data, retrieval, validate
 from cpjax.train.distributed import make_mesh, replicate
 from cpjax.train.state import init_state
-from cpjax.train.step import cgc_term, loss_fn, make_train_step, prepare_one
+from cpjax.train.step import cgc_term, keypoint_config, loss_fn, make_train_step, prepare_one
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_train import VOCAB, tiny_config, write_demos
@@ -200,3 +200,28 @@ def test_retrieval_of_a_b_checkpoint(b_step, demos, tmp_path, capsys):
     assert retrieval.main(args[:-1] + ["0"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--count must be >= 1" in err, err
+
+
+def test_keypoint_config_follows_the_train_fields():
+    """The step's keypoints: M, NMS radius and mode from train.cgc_*, candidates co-visible in
+    view 1 and at least one other view (L_cgc ranks each pair's shared keypoints)."""
+    k = keypoint_config(b_config(cgc_keypoints=50, cgc_nms_radius=6, cgc_noisy=True))
+    assert (k.num, k.nms_radius, k.mode, k.require_all) == (50, 6, "noisy", False)
+    assert keypoint_config(b_config()).mode == "exact"
+
+
+def test_a_checkpoint_older_than_the_cgc_fields_still_resumes(tmp_path):
+    """A variant A checkpoint written before the train.cgc_* fields existed (its meta.json
+    lacks them) reads them as their defaults (checkpoint.ADDED_FIELDS): it restores under
+    today's config, for resuming as well as for evaluation."""
+    cfg = tiny_config()
+    checkpoint.save(tmp_path / "ck", init_state(cfg), cfg)
+    meta_file = tmp_path / "ck" / "meta.json"
+    meta = json.loads(meta_file.read_text())
+    cgc_fields = [k for k in meta["config"] if k.startswith("train.cgc_")]
+    assert len(cgc_fields) == 7
+    for k in cgc_fields:
+        del meta["config"][k]
+    meta_file.write_text(json.dumps(meta))
+    assert checkpoint.config_of(tmp_path / "ck") == cfg
+    assert int(checkpoint.restore(tmp_path / "ck", init_state(cfg), cfg).step) == 0
