@@ -49,7 +49,7 @@ class TrainConfig:
     # L_cgc (variants trained with it, CGC_VARIANTS; the paper's appendix table for lambda,
     # tau, zeta and M). zeta is in view units: the cube frame's at stage 1 (0.1 = 5 cm, the
     # 1 m cube spanning 2 units), zoom times that at stage 2, whose views span a quarter of it
-    # (docs/policy.md#cross-view-geometric-consistency says why).
+    # (docs/policy.md#cross-view-geometric-consistency-variant-b says why).
     cgc_weight: float = 1.0  # lambda in L = L_action + lambda L_cgc
     cgc_tau: float = 0.01  # SmoothAP's sigmoid temperature
     cgc_zeta: float = 0.1  # keypoints farther apart than this are negatives
