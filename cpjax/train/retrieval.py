@@ -134,7 +134,6 @@ def _main(args) -> int:
     first = cfg.train.episodes if args.first is None else cfgmod.check_flag("--first", args.first, cfgmod.Range(0))
     count = cfg.train.val_episodes if args.count is None else args.count
     cfgmod.check_flag("--count", count, cfgmod.EPISODES)
-    cli.check_dir(Path(args.data), "--data")
     state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
     samples, _ = data.load_samples(args.data, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab,
                                    checkpoint.read_vocab(ckpt), episodes=(first, first + count))
