@@ -9,7 +9,7 @@ from cpjax.losses.action import (
     soft_cross_entropy,
 )
 from cpjax.losses.saliency import normalize_maps, saliency_kl
-from cpjax.losses.smoothap import APResult, cgc_loss, cycle_ap, smooth_ap
+from cpjax.losses.smoothap import APResult, cgc_loss, cycle_ap, loss_of_pairs, smooth_ap
 from cpjax.render.heatmap import gaussian_heatmap  # the translation targets these losses take
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "cycle_ap",
     "class_cross_entropy",
     "gaussian_heatmap",
+    "loss_of_pairs",
     "normalize_maps",
     "saliency_kl",
     "smooth_ap",

@@ -119,9 +119,14 @@ def cgc_loss(
     valid keypoint, so an empty pair does not pull the loss up to 1; with none at all the loss
     is 0 (no gradient) and has_valid is False. For a batch, vmap and weight by has_valid.
     """
-    per_pair = cycle_ap(feats, points, valid, tau, zeta)
-    w = per_pair.has_valid.astype(jnp.float32)  # [N]
-    n_pairs = jnp.sum(w)
-    mean_ap = jnp.sum(w * per_pair.value) / jnp.maximum(n_pairs, 1.0)
+    return loss_of_pairs(cycle_ap(feats, points, valid, tau, zeta))
+
+
+def loss_of_pairs(per_pair: APResult) -> APResult:
+    """L_cgc from `cycle_ap`'s per-pair SmoothAP (value and has_valid [..., N]): 1 - the mean
+    over the pairs that have a valid keypoint, 0 (has_valid False) where none has one."""
+    w = per_pair.has_valid.astype(jnp.float32)  # [..., N]
+    n_pairs = jnp.sum(w, -1)
+    mean_ap = jnp.sum(w * per_pair.value, -1) / jnp.maximum(n_pairs, 1.0)
     loss = jnp.where(n_pairs > 0, 1.0 - mean_ap, 0.0)
     return APResult(value=loss, has_valid=n_pairs > 0)

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from cpjax import config as cfgmod
 from cpjax import geometry as geo
 from cpjax import optim
-from cpjax.losses import ActionLogits, ActionTargets, action_loss, cycle_ap, soft_cross_entropy
+from cpjax.losses import ActionLogits, ActionTargets, action_loss, cycle_ap, loss_of_pairs, soft_cross_entropy
 from cpjax.nets import policy
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
@@ -95,10 +95,10 @@ def cgc_term(feats: jax.Array, kp: kplib.Keypoints, scale: float, cfg, prefix: s
     keypoints a sample (valid in view 1) and those valid in all three views."""
     t = cfg.train
     ap = jax.vmap(lambda f, p, v: cycle_ap(f, p * scale, v, t.cgc_tau, t.cgc_zeta))(feats, kp.points, kp.valid)
+    per_sample = loss_of_pairs(ap)  # each sample's L_cgc [B], 0 where it has no keypoint
+    has = per_sample.has_valid.astype(jnp.float32)  # [B]
+    loss = jnp.sum(has * per_sample.value) / jnp.maximum(jnp.sum(has), 1.0)
     w = ap.has_valid.astype(jnp.float32)  # [B, 3]
-    per_sample = jnp.sum(w * ap.value, 1) / jnp.maximum(jnp.sum(w, 1), 1.0)  # mean AP of its pairs
-    has = jnp.any(ap.has_valid, 1).astype(jnp.float32)  # [B]
-    loss = jnp.sum(has * (1.0 - per_sample)) / jnp.maximum(jnp.sum(has), 1.0)
     pair_ap = jnp.sum(w * ap.value, 0) / jnp.maximum(jnp.sum(w, 0), 1.0)  # [3]
     metrics = {prefix: loss, f"{prefix}_keypoints": jnp.mean(jnp.sum(kp.valid[:, 0], -1).astype(jnp.float32)),
                f"{prefix}_covisible": jnp.mean(kp.count.astype(jnp.float32))}
