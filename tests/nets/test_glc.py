@@ -301,3 +301,29 @@ def test_forward_backward_jitted_at_cpu_tiny():
         assert all(norm(jax.tree.map(lambda a, i=i: a[i], group)) > 0 for i in range(group.norm1.scale.shape[0]))
     assert norm(grads.glc) > 0 and norm(grads.glc.attn.pool_q) > 0
     assert all(norm(d) > 0 for d in grads.decoder) and norm(grads.head) > 0
+
+
+@pytest.mark.parametrize("shape,stride,transpose", [
+    ((2, 4, 8, 8, 6), (1, 1, 1), False),  # a key/value pool at stride 1
+    ((2, 4, 8, 8, 6), (1, 2, 2), False),  # the query pool of a stage change
+    ((2, 3, 4, 5, 6), (1, 2, 2), True),  # the decoder's upsampling
+    ((1, 3, 5, 7, 4), (2, 2, 2), True),  # odd sizes, stride in time too
+])
+def test_depthwise_shifts_equal_the_grouped_conv(shape, stride, transpose):
+    # The CPU's default impl ("shifts") must compute the same sums as XLA's grouped convolution,
+    # values and gradients, forward and transposed, or the CPU and GPU models would differ.
+    x = jax.random.normal(KEY, shape)
+    w = jax.random.normal(jax.random.PRNGKey(1), (3, 3, 3, 1, 2))
+
+    def loss(impl):
+        return lambda w, x: jnp.sum(jnp.sin(G._depthwise(w, x, stride, transpose, impl)))
+
+    y = {i: G._depthwise(w, x, stride, transpose, i) for i in ("conv", "shifts")}
+    assert y["conv"].shape == y["shifts"].shape
+    expect = tuple(n * s if transpose else -(-n // s) for n, s in zip(shape[1:4], stride))
+    assert y["shifts"].shape == (shape[0], *expect, shape[4])
+    np.testing.assert_allclose(y["shifts"], y["conv"], atol=1e-5)
+    for a, b in zip(jax.grad(loss("conv"), (0, 1))(w, x), jax.grad(loss("shifts"), (0, 1))(w, x)):
+        np.testing.assert_allclose(b, a, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="unknown depthwise impl"):
+        G._depthwise(w, x, stride, transpose, "fft")
