@@ -47,9 +47,14 @@ class SimConfig:
     batch: int = 4  # episodes simulated together (vmapped on accelerators)
     shadows: bool = False
     record_wrist: bool = True  # wrist frames along motions (needs control.record_every > 0)
+    # All four cameras' RGB-D, parameters and proprioception along motions instead (needs
+    # control.record_every > 0): the egocentric videos and demo augmentation read them. About
+    # 4x the wrist frames' rendering and bytes (docs/gaze.md measures it), so off in the
+    # policy presets and on in the gaze pretraining's (cpjax.train.pretrain_gaze).
+    record_all: bool = False
     render: bool = True  # the cameras at every keyframe (off: physics-only benchmarks)
 
     def without_recording(self) -> "SimConfig":
         """The same simulation, recording nothing along motions (evaluation sweeps)."""
         return dataclasses.replace(self, control=dataclasses.replace(self.control, record_every=0), record_wrist=False,
-                                   render=True)
+                                   record_all=False, render=True)

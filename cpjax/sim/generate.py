@@ -41,7 +41,11 @@ def demo_to_arrays(task: Task, demo: rollout.Demo, episodes: np.ndarray) -> dict
         "variation": d.variation.astype(np.int32), "episode": episodes.astype(np.int32),
         "instruction": np.array([task.instruction(int(v)) for v in d.variation]),
     }
-    if d.wrist is not None:
+    if isinstance(d.wrist, rollout.MotionFrames):
+        m = d.wrist
+        out.update(motion_rgb=m.rgb, motion_depth=m.depth, motion_intrinsics=m.intrinsics, motion_cam2world=m.cam2world,
+                   motion_proprio=m.proprio, ee_pos=m.ee_pos)
+    elif d.wrist is not None:
         out.update(wrist_rgb=d.wrist.rgb, wrist_depth=d.wrist.depth, wrist_cam2world=d.wrist.cam2world,
                    ee_pos=d.wrist.ee_pos)
     return out

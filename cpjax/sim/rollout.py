@@ -7,9 +7,12 @@ argument was 40x slower on the CPU, see DESIGN.md), and the per-env fields an ep
 
 A demonstration records, before each keyframe k: the four cameras' RGB-D and parameters,
 proprioception (gripper open, the two finger widths, k, the hand's pose) and the action
-(keyframe k); and along
-every executed motion, wrist-camera frames with the end-effector's 3D position every
-`record_every` substeps (the dynamic-view stream pretrains on these).
+(keyframe k); and along every executed motion, every `record_every` substeps, either the
+wrist camera's frames with the end-effector's 3D position (`WristFrames`, sim.record_wrist)
+or all four cameras' RGB-D, parameters, proprioception and the end-effector's position
+(`MotionFrames`, sim.record_all): what the dynamic virtual camera renders from
+(`cpjax.render.egocentric`) and what RVT-2's demo augmentation trains on (an intermediate
+observation labelled with the keyframe its motion heads to, `train.data.load_motion_samples`).
 """
 
 from __future__ import annotations
@@ -49,6 +52,19 @@ class WristFrames(NamedTuple):
     ee_pos: jax.Array  # [T, 3] tool centre point, world frame
 
 
+class MotionFrames(NamedTuple):
+    """Every camera along a motion, [T, ...]: the `Observation` of each recorded substep (the
+    four cameras in CAMERA_NAMES order, proprioception with the keyframe index k of the motion)
+    and the tool centre point's world position."""
+
+    rgb: jax.Array  # uint8 [T, 4, H, W, 3]
+    depth: jax.Array  # float32 [T, 4, H, W]
+    intrinsics: jax.Array  # [T, 4, 3, 3]
+    cam2world: jax.Array  # [T, 4, 4, 4]
+    proprio: jax.Array  # [T, PROPRIO_SIZE]
+    ee_pos: jax.Array  # [T, 3]
+
+
 def env_model(world: scene.World, ep: base.Episode) -> mjx.Model:
     """The world's model with this episode's per-env fields."""
     return world.mjx_model.replace(body_pos=ep.body_pos)
@@ -65,14 +81,18 @@ def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Ar
     return EnvState(d, ep, jnp.int32(0), jnp.bool_(False), jnp.int32(control.OK))
 
 
-def observe(world: scene.World, st: EnvState, cfg: SimConfig) -> Observation:
-    """Render the four cameras and read proprioception."""
-    d = st.d
+def _proprio(world: scene.World, d: mjx.Data, k: jax.Array) -> jax.Array:
     fingers = d.qpos[world.finger_qadr]
     n_arm = len(world.arm_qadr)
     grip_open = (d.ctrl[n_arm] > 0.5 * 0.04).astype(jnp.float32)
     hand_pos, hand_quat = robot.tcp_pose(d, robot.robot_of(world.mjx_model))
-    proprio = pack_proprio(Proprio(grip_open[None], fingers, st.k.astype(jnp.float32)[None], hand_pos, hand_quat))
+    return pack_proprio(Proprio(grip_open[None], fingers, k.astype(jnp.float32)[None], hand_pos, hand_quat))
+
+
+def observe(world: scene.World, st: EnvState, cfg: SimConfig) -> Observation:
+    """Render the four cameras and read proprioception."""
+    d = st.d
+    proprio = _proprio(world, d, st.k)
     if cfg.render:
         fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
         return Observation(fr.rgb, fr.depth, fr.K, fr.cam2world, proprio)
@@ -81,21 +101,38 @@ def observe(world: scene.World, st: EnvState, cfg: SimConfig) -> Observation:
     return Observation(jnp.zeros((4, s, s, 3), jnp.uint8), jnp.zeros((4, s, s)), k, c2w, proprio)
 
 
-def _wrist_observer(world: scene.World, ep: base.Episode, rb: robot.Robot, cfg: SimConfig):
+def _motion_observer(world: scene.World, st: EnvState, rb: robot.Robot, cfg: SimConfig):
+    """What `control.execute` records every record_every substeps: MotionFrames (record_all),
+    WristFrames (record_wrist) or nothing."""
+    if cfg.control.record_every <= 0 or not (cfg.record_all or cfg.record_wrist):
+        return None
+    m = env_model(world, st.ep)
+    # A step integrates qpos after computing the poses (xpos, geom_xpos, cam_xpos) the render
+    # reads, so those lag qpos by one substep, while tcp_pose reads qpos: recompute the poses
+    # and cameras from qpos first (mjx.kinematics, mjx.camlight), so the images and the
+    # end-effector are of one instant (on a fast motion a substep moves the hand about 1 cm).
+    if cfg.record_all:
+        def obs(d):
+            d = mjx.camlight(m, mjx.kinematics(m, d))
+            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
+            return MotionFrames(fr.rgb, fr.depth, fr.K, fr.cam2world, _proprio(world, d, st.k), robot.tcp_pose(d, rb)[0])
+
+        return obs
     wrist = (CAMERA_NAMES.index("wrist"),)
 
     def obs(d):
-        fr = raycast.render(world, d, ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
+        d = mjx.camlight(m, mjx.kinematics(m, d))
+        fr = raycast.render(world, d, st.ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
         return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], robot.tcp_pose(d, rb)[0])
 
-    return obs if (cfg.record_wrist and cfg.control.record_every > 0) else None
+    return obs
 
 
 def step(world: scene.World, task: base.Task, st: EnvState, action: jax.Array, cfg: SimConfig):
     """Execute one keypose action (9,). Returns (state, ExecInfo)."""
     m = env_model(world, st.ep)
     rb = robot.robot_of(world.mjx_model)
-    d, info = control.execute(m, st.d, action, rb, cfg.control, _wrist_observer(world, st.ep, rb, cfg))
+    d, info = control.execute(m, st.d, action, rb, cfg.control, _motion_observer(world, st, rb, cfg))
     ep = task.update(world, d, st.ep)
     failed = st.failed | ~info.ok
     reason = jnp.where(st.failed, st.reason, info.reason)
@@ -108,7 +145,7 @@ class Demo(NamedTuple):
     obs: Observation  # [K, ...]
     action: jax.Array  # [K, 9]
     n_keyframes: jax.Array  # int32
-    wrist: WristFrames | None  # [K, T, ...]
+    wrist: WristFrames | MotionFrames | None  # [K, T, ...] along each keyframe's motion
     success: jax.Array  # bool
     failed: jax.Array  # bool
     reason: jax.Array  # int32

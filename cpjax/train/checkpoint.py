@@ -50,7 +50,8 @@ ADDED_FIELDS = {"train.fold_yaw": False, "net.hand_pose": False,
                 # L_cgc's, added with variant B: an older checkpoint is variant A, which reads none
                 # of them, so the defaults of the time they were added stand in.
                 "train.cgc_weight": 1.0, "train.cgc_tau": 0.01, "train.cgc_zeta": 0.1, "train.cgc_keypoints": 300,
-                "train.cgc_nms_radius": 4, "train.cgc_stage2": False, "train.cgc_noisy": False}
+                "train.cgc_nms_radius": 4, "train.cgc_stage2": False, "train.cgc_noisy": False,
+                "sim.record_all": False}
 
 # Tests set this to a function called with each step's name ("state", "meta", "rename",
 # "clean") once that step is on disk, e.g. to kill the writer there.
