@@ -1,0 +1,182 @@
+"""Egocentric frames from a dynamic virtual camera (the paper's "Egocentric Video Rendering"):
+the four cameras' cloud of one recorded instant, rendered from a perspective camera that
+follows the wrist camera, labelled with the end-effector's pixel. Pure, one frame at a time
+(vmap over frames and demos); `cpjax.render.videos` builds the datasets from demos.
+
+Why not the raw wrist camera: it is rigidly mounted on the hand, so the end-effector projects
+to one constant pixel in every frame (`wrist_frame` shows it) and a gaze model learns a
+constant. Any camera rigidly attached to the hand has the same flaw, whatever its offset or
+field of view, so the virtual camera here is not rigid:
+
+  orientation  the wrist camera's, at this instant;
+  position     the wrist camera's pulled back `pullback` metres along its optical axis, then
+               *followed* with a first-order lag: each recorded frame it moves a fraction
+               1 - exp(-record_every / lag_substeps) of the way to that target (a chase
+               camera, the head following the hand). While the hand moves, the camera trails
+               it and the end-effector's projection moves ahead in the direction of motion;
+               when the hand stops, the camera catches up and the projection returns;
+  field of view `fov`, wider than the wrist camera's 60 degrees (human head-mounted video;
+               Ego4D's is about 90).
+
+The paper's own mechanism (the RVT renderer with the wrist camera's raw extrinsics) is not
+published in enough detail to copy; this one is ours (README, "Differences from the paper").
+
+Two clips a motion, one for each policy stage's cube: stage 1 renders the whole cube; stage 2
+the zoomed cube of the motion's keyframe target (RVT-2's: the cloud scaled by `zoom` about
+the target, only points inside the zoomed box kept), with the camera mapped by the same
+scaling, so it sees the same rays of a cropped scene and its depth reads in the zoomed cube's
+units. The end-effector is labelled in view at stage 2 only inside that box too.
+
+Frames: cube units (cloud.py) for points, cameras and depth; pixels (column, row), centres at
+integers (cameras.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cpjax.render import cameras as camlib
+from cpjax.render import cloud as cl
+from cpjax.render import views as vw
+from cpjax.render import zbuffer
+
+WRIST = 3  # CAMERA_NAMES.index("wrist")
+
+
+@dataclasses.dataclass(frozen=True)
+class EgoConfig:
+    """The dynamic virtual camera. Static (hashable): jitted programs are cached by it."""
+
+    size: int = 224  # pixels, square (the paper's videos: 224 x 224, the virtual views' size)
+    fov: float = 90.0  # degrees, both axes (Ego4D's head-mounted cameras: about 90)
+    pullback: float = 0.12  # metres behind the wrist camera along its optical axis
+    lag_substeps: float = 200.0  # the follow's time constant, in physics substeps (docs/gaze.md: why 200)
+    zoom: float = 4.0  # stage 2's cube: RVT-2's zoom about the keyframe target
+    radius: int = 1  # the splat's radius in pixels (zbuffer.splat, "plus" kernel)
+
+    def __post_init__(self):
+        check_ego_config(self)
+
+    def follow_gain(self, record_every: int) -> float:
+        """The fraction of the way to its target the camera moves each recorded frame."""
+        return 1.0 - math.exp(-record_every / self.lag_substeps) if self.lag_substeps > 0 else 1.0
+
+
+def check_ego_config(cfg: EgoConfig) -> None:
+    """ValueError naming the first field out of range, in one line."""
+    checks = ((8 <= cfg.size <= 1024, f"size must be in 8..1024 pixels, got {cfg.size}"),
+              (0.0 < cfg.fov < 180.0, f"fov must be in (0, 180) degrees, got {cfg.fov}"),
+              (math.isfinite(cfg.pullback) and cfg.pullback >= 0, f"pullback must be >= 0 metres, got {cfg.pullback}"),
+              (math.isfinite(cfg.lag_substeps) and cfg.lag_substeps >= 0,
+               f"lag_substeps must be >= 0 (0: no lag), got {cfg.lag_substeps}"),
+              (math.isfinite(cfg.zoom) and cfg.zoom >= 1.0, f"zoom must be >= 1, got {cfg.zoom}"),
+              (0 <= cfg.radius <= 4, f"radius must be in 0..4 pixels, got {cfg.radius}"))
+    for ok, msg in checks:
+        if not ok:
+            raise ValueError(f"egocentric config: {msg}")
+
+
+class EgoFrame(NamedTuple):
+    """One labelled egocentric frame."""
+
+    rgb: jax.Array  # uint8 [S, S, 3], black background
+    depth: jax.Array  # float32 [S, S], the stage's cube units along the optical axis; BG_DEPTH (-1) background
+    uv: jax.Array  # float32 [2], the end-effector's pixel (column, row)
+    visible: jax.Array  # bool [], in front of the camera, on the image (and, at stage 2, in the box)
+
+
+def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig) -> jax.Array:
+    """The dynamic virtual camera's poses along a video: wrist cam2world [T, 4, 4] (OpenCV, world
+    metres, in time order) -> [T, 4, 4]: the wrist's rotation, the pulled-back position
+    followed with a first-order lag starting at the first frame's (module docstring)."""
+    rot = wrist_cam2world[:, :3, :3]
+    target = wrist_cam2world[:, :3, 3] - cfg.pullback * rot[:, :, 2]  # back along the optical axis (+z)
+    gain = jnp.float32(cfg.follow_gain(record_every))
+
+    def follow(pos, tgt):
+        pos = pos + gain * (tgt - pos)
+        return pos, pos
+
+    _, pos = jax.lax.scan(follow, target[0], target)
+    return wrist_cam2world.at[:, :3, 3].set(pos)
+
+
+def _camera(rot_w: jax.Array, origin: jax.Array, cfg: EgoConfig) -> camlib.VirtualCamera:
+    """The perspective camera with world rotation rot_w (cam2world's [3, 3]) at `origin` in a
+    cube frame (rotations are shared by the world and the cube, which only scale and shift)."""
+    f = 0.5 * cfg.size / math.tan(math.radians(cfg.fov) / 2.0)
+    rot = rot_w.T
+    return camlib.VirtualCamera(rot=rot, trans=-rot @ origin, scale=jnp.float32(1.0), focal=jnp.full((2,), f, jnp.float32),
+                                centre=jnp.full((2,), 0.5 * cfg.size - 0.5, jnp.float32), perspective=jnp.float32(1.0),
+                                near=jnp.float32(camlib.DYN_NEAR), far=jnp.float32(camlib.DYN_FAR * cfg.zoom),
+                                height=cfg.size, width=cfg.size)
+
+
+def _label(cam: camlib.VirtualCamera, point: jax.Array) -> tuple[jax.Array, jax.Array]:
+    uv, z = camlib.project(cam, point)
+    return uv, camlib.visible(cam, uv, z)
+
+
+def _draw(cam: camlib.VirtualCamera, cloud: cl.Cloud, radius: int) -> tuple[jax.Array, jax.Array]:
+    img = vw.render_views(cam, cloud.xyz, cloud.rgb, cloud.valid, radius=radius).images[0]
+    rgb = jnp.round(jnp.clip(img[..., 3:6], 0.0, 1.0) * 255.0).astype(jnp.uint8)
+    return rgb, img[..., 6]
+
+
+def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
+               ee_pos: jax.Array, target: jax.Array, cfg: EgoConfig) -> EgoFrame:
+    """Both stages' frames of one recorded instant: an EgoFrame whose fields have a leading
+    stage axis [2, ...] (0: the whole cube, 1: the zoomed cube about `target`).
+
+    rgb uint8 [4, H, W, 3], depth [4, H, W] metres, intrinsics [4, 3, 3], cam2world [4, 4, 4]:
+    the four cameras (CAMERA_NAMES order). virtual_c2w [4, 4]: this frame's `virtual_poses`.
+    ee_pos [3]: the tool centre point, world metres. target [3]: the keyframe this motion
+    heads to, world metres (stage 2's zoom centre).
+    """
+    cloud = cl.to_cube(cl.fuse(rgb, depth, intrinsics, cam2world))
+    rot_w, origin = virtual_c2w[:3, :3], cl.normalise(virtual_c2w[:3, 3])
+    ee = cl.normalise(ee_pos)
+    cam1 = _camera(rot_w, origin, cfg)
+    rgb1, depth1 = _draw(cam1, cloud, cfg.radius)
+    uv1, vis1 = _label(cam1, ee)
+    # Stage 2: scale the cloud and the camera about the target; keep the zoomed box.
+    c = cl.normalise(target)
+    s = jnp.float32(cfg.zoom)
+    pts = s * (cloud.xyz - c)
+    inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
+    cam2 = _camera(rot_w, s * (origin - c), cfg)
+    rgb2, depth2 = _draw(cam2, cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside), cfg.radius)
+    ee2 = s * (ee - c)
+    uv2, vis2 = _label(cam2, ee2)
+    vis2 = vis2 & jnp.all(jnp.abs(ee2) <= 1.0)
+    return EgoFrame(jnp.stack([rgb1, rgb2]), jnp.stack([depth1, depth2]), jnp.stack([uv1, uv2]), jnp.stack([vis1, vis2]))
+
+
+def wrist_frame(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, ee_pos: jax.Array,
+                cfg: EgoConfig) -> EgoFrame:
+    """The raw wrist camera's frame, for comparison, in the egocentric frames' format: rgb
+    uint8 [H, W, 3], depth [H, W] metres (0 = no hit), intrinsics [3, 3], cam2world [4, 4];
+    resized to cfg.size (colour by area averaging, depth by nearest, so no depth is averaged
+    with the background), depth in stage-1 cube units with BG_DEPTH where nothing was hit, and
+    the end-effector's pixel (constant, the hand carries the camera) at that size."""
+    h, w = depth.shape
+    cam = camlib.pinhole_camera(intrinsics, cam2world, h, w)
+    uv, vis = _label(cam, cl.normalise(ee_pos))
+    sy, sx = cfg.size / h, cfg.size / w
+    colour = jax.image.resize(rgb.astype(jnp.float32), (cfg.size, cfg.size, 3), "linear", antialias=True)
+    rows = jnp.clip(((jnp.arange(cfg.size) + 0.5) / sy).astype(jnp.int32), 0, h - 1)
+    cols = jnp.clip(((jnp.arange(cfg.size) + 0.5) / sx).astype(jnp.int32), 0, w - 1)
+    d = depth[rows][:, cols]
+    _, half = cl.cube_frame()
+    d = jnp.where(d > 0, d / np.float32(half), zbuffer.BG_DEPTH)
+    uv = (uv + 0.5) * jnp.array([sx, sy], jnp.float32) - 0.5
+    return EgoFrame(jnp.round(jnp.clip(colour, 0, 255)).astype(jnp.uint8), d, uv, vis)
+
+
+__all__ = ["EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "virtual_poses", "wrist_frame", "WRIST"]
