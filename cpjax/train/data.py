@@ -2,8 +2,11 @@
 that live on the device, and task-uniform batches drawn inside the jitted step.
 
 A sample is one keyframe of one demo: what the four cameras saw before it, proprioception, the
-instruction's tokens and the expert's next keypose. Drawing batches on the device from the
-train state's key keeps the whole step pure, so a resumed run draws the same batches.
+instruction's tokens and the expert's next keypose (`load_samples`); or, RVT-2's demo
+augmentation, one frame recorded along the motion to a keyframe, labelled with that keyframe's
+keypose (`load_motion_samples`, demos recorded with sim.record_all). Drawing batches on the
+device from the train state's key keeps the whole step pure, so a resumed run draws the same
+batches.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from cpjax.sim import dataset, generate
 from cpjax.sim.tasks import get_task, vocabulary
 
 SAMPLE_FIELDS = Observation._fields + ("action",)  # the dataset fields a sample is built from
+# ... and a motion sample (`load_motion_samples`, demos recorded with sim.record_all)
+MOTION_SAMPLE_FIELDS = tuple("motion_" + f for f in Observation._fields) + ("action",)
 
 
 class DataError(BadInput):
@@ -113,7 +118,37 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     the dataset, task or shard when something is missing, fails its checksum or holds fewer
     demos than `episodes` asks for.
     """
-    wanted = SAMPLE_FIELDS + ("n_keyframes", "instruction", "success")
+    return _load(root, tasks, text_len, text_vocab, vocab, successful_only, episodes, verify, every=None)
+
+
+def load_motion_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int, text_vocab: int,
+                        vocab: tuple[str, ...], successful_only: bool = True, episodes: tuple[int, int] | None = None,
+                        verify: bool = True, every: int = 1) -> tuple[Sample, TaskIndex]:
+    """Every frame recorded along the motions of every (successful) demo of `tasks` (demos
+    generated with sim.record_all), as host arrays grouped by task: RVT-2's and PerAct's demo
+    augmentation. A frame recorded along motion k, the executed motion towards keyframe k, is
+    labelled with keyframe k's action; its observation is the motion_* fields' (all four
+    cameras, proprioception with the keyframe index k as recorded). Instructions are tokenised
+    as `load_samples` does.
+
+    Within a task the samples run demo by demo, keyframe by keyframe, frame by frame in time
+    order. every: keep frames 0, every, 2 * every, ... of each motion (>= 1). episodes, verify
+    and the dropped padding keyframes (with their motions) as in `load_samples`. Raises
+    DataError naming the dataset, task or shard as `load_samples` does, and when the demos
+    hold no motion frames (generated without sim.record_all=true).
+    """
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise DataError(f"{root}: every={every!r} must be a whole number of frames >= 1")
+    return _load(root, tasks, text_len, text_vocab, vocab, successful_only, episodes, verify, every=int(every))
+
+
+def _load(root, tasks, text_len, text_vocab, vocab, successful_only, episodes, verify,
+          every: int | None) -> tuple[Sample, TaskIndex]:
+    """`load_samples` (every None: the observations before keyframes) and `load_motion_samples`
+    (every n: every n-th frame along each motion, from `MOTION_SAMPLE_FIELDS`)."""
+    motion = every is not None
+    pre = "motion_" if motion else ""  # the observation's fields are the dataset's pre + name
+    wanted = (MOTION_SAMPLE_FIELDS if motion else SAMPLE_FIELDS) + ("n_keyframes", "instruction", "success")
     if episodes is not None and not 0 <= episodes[0] < episodes[1]:
         raise DataError(f"{root}: demos {episodes[0]}..{episodes[1] - 1} is not a range of demos")
     try:
@@ -125,6 +160,9 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
     for t, name in enumerate(tasks):
         entry = manifest["tasks"].get(name, {})  # a missing task: load_task names it
         listed = entry.get("fields", {})
+        if listed and motion and "motion_rgb" not in listed:
+            raise DataError(f"{root}: the demos of {name!r} hold no motion frames (no 'motion_rgb'): "
+                            "generate them with sim.record_all=true")
         missing = [f for f in wanted if f not in listed]
         if listed and missing:
             raise DataError(f"{root}: the demos of {name!r} lack the fields {', '.join(missing)}")
@@ -133,7 +171,8 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
             lo, hi = episodes
             raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
         try:
-            # Only what a sample holds: the wrist-camera videos stay on disk (still checksummed).
+            # Only what a sample holds: the other images (wrist or motion videos, or the
+            # keyframes' for motion samples) stay on disk (still checksummed).
             d = dataset.load_task(root, name, verify=verify, fields=wanted)
         except dataset.DatasetError as e:
             raise DataError(str(e)) from None
@@ -145,8 +184,8 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:
             keep &= d["success"][:, None]
-        for f in ("action", "proprio", "depth", "intrinsics", "cam2world"):
-            if not np.all(np.isfinite(d[f][keep] if f in ("action", "proprio") else d[f])):
+        for f in ("action", pre + "proprio", pre + "depth", pre + "intrinsics", pre + "cam2world"):
+            if not np.all(np.isfinite(d[f][keep] if f in ("action", pre + "proprio") else d[f])):
                 raise DataError(f"{root}: the demos of {name!r} hold non-finite values in {f!r}")
         ep, kf = np.nonzero(keep)
         if len(ep) == 0:
@@ -155,8 +194,13 @@ def load_samples(root: str | os.PathLike, tasks: tuple[str, ...], text_len: int,
             tok, mask = text.tokenize([str(s) for s in d["instruction"]], text_len, text_vocab, vocab)
         except ValueError as e:
             raise DataError(f"{root}: {name}: {e}") from None
-        obs = Observation(rgb=d["rgb"][ep, kf], depth=d["depth"][ep, kf], intrinsics=d["intrinsics"][ep, kf],
-                          cam2world=d["cam2world"][ep, kf], proprio=d["proprio"][ep, kf].astype(np.float32))
+        at = (ep, kf)  # each sample's observation in the fields [E, K, ...] (motion: [E, K, T, ...])
+        if motion:  # each kept motion's frames 0, every, 2 * every, ...: demo and keyframe repeated
+            frames = np.arange(0, d["motion_rgb"].shape[2], every)
+            at = (np.repeat(ep, len(frames)), np.repeat(kf, len(frames)), np.tile(frames, len(ep)))
+            ep, kf = at[:2]
+        obs = Observation(rgb=d[pre + "rgb"][at], depth=d[pre + "depth"][at], intrinsics=d[pre + "intrinsics"][at],
+                          cam2world=d[pre + "cam2world"][at], proprio=d[pre + "proprio"][at].astype(np.float32))
         parts.append(Sample(obs, action=d["action"][ep, kf].astype(np.float32), tokens=tok[ep], token_mask=mask[ep],
                             task=np.full(len(ep), t, np.int32)))
         starts.append(n)
