@@ -1,7 +1,8 @@
 """GLC's position-aware pretraining (the paper's "Position-aware Pretraining"): GLC predicts
 the end-effector's pixel in egocentric RGB-D clips, one saliency map a frame, trained with
 GLC's KL loss against a Gaussian at the end-effector. The pure pieces: targets, frame
-sampling, the loss, and one jitted train step; no I/O (a CLI that reads videos comes later).
+sampling, the loss, and one jitted train step; no I/O (`cpjax.train.pretrain_gaze` is the
+command that reads the videos and runs them).
 
 The loss is GLC's (`cpjax.losses.saliency.saliency_kl`, GLC's `KLDiv` in
 slowfast/models/losses.py): each frame's prediction P = softmax(logits / 2) over its pixels
@@ -134,8 +135,12 @@ def gaze_targets(uv: jax.Array, visible: jax.Array, shape: tuple[int, int, int],
     return jnp.where(mask[..., None, None], hm, 0.0), mask
 
 
-def sample_frames(key: jax.Array, n_frames_in_clip: int, k: int) -> jax.Array:
-    """k sorted random frame indices, int32 [k], in [0, n_frames_in_clip) (a static length).
+def sample_frames(key: jax.Array, n_frames_in_clip, k: int, max_len: int | None = None) -> jax.Array:
+    """k sorted random frame indices, int32 [k], in [0, n_frames_in_clip).
+
+    n_frames_in_clip: the clip's valid frames, a Python int or a traced int32 (clips of a
+    dataset differ in length and are padded to `max_len`, the static padded length; default
+    n_frames_in_clip itself, which must then be an int).
 
     Without replacement when the clip has at least k frames: k distinct frames, as GLC's
     "randomly sample 8 frames per clip" reads, so no frame is counted twice in the loss and the
@@ -143,10 +148,21 @@ def sample_frames(key: jax.Array, n_frames_in_clip: int, k: int) -> jax.Array:
     A shorter clip draws with replacement (sorted, so repeats are adjacent). Sorted: GLC reads
     the frames in time order (its temporal convolutions and time position embedding).
     """
-    if n_frames_in_clip < 1 or k < 1:
-        raise ValueError(f"need n_frames_in_clip >= 1 and k >= 1, got {n_frames_in_clip} and {k}")
-    idx = jax.random.choice(key, n_frames_in_clip, (k,), replace=n_frames_in_clip < k)
-    return jnp.sort(idx).astype(jnp.int32)
+    if max_len is None:
+        max_len = n_frames_in_clip
+    if not isinstance(max_len, int) or max_len < 1 or k < 1:
+        raise ValueError(f"need a static max_len >= 1 and k >= 1, got {max_len!r} and {k}")
+    if isinstance(n_frames_in_clip, int) and not 1 <= n_frames_in_clip <= max_len:
+        raise ValueError(f"need 1 <= n_frames_in_clip <= max_len={max_len}, got {n_frames_in_clip}")
+    n = jnp.asarray(n_frames_in_clip, jnp.int32)
+    k_distinct, k_repeat = jax.random.split(key)
+    # Distinct: the k highest of uniform scores over the valid frames (padding scores -1 and
+    # -2 are never among them while n >= k).
+    width = max(max_len, k)
+    scores = jnp.where(jnp.arange(width) < n, jax.random.uniform(k_distinct, (width,)), -1.0 - (jnp.arange(width) >= max_len))
+    distinct = jnp.sort(jax.lax.top_k(scores, k)[1])
+    repeat = jnp.sort(jnp.minimum((jax.random.uniform(k_repeat, (k,)) * n).astype(jnp.int32), n - 1))
+    return jnp.where(n >= k, distinct, repeat).astype(jnp.int32)
 
 
 # ----------------------------------------------------------------------------- loss
@@ -227,30 +243,34 @@ def init_gaze_state(cfg: GazeConfig) -> GazeState:
     return GazeState(params, make_gaze_optimizer(cfg, params).init(params), jnp.zeros((), jnp.int32), key)
 
 
-def draw_batch(key: jax.Array, clips: jax.Array, uv: jax.Array, visible: jax.Array, batch: int, k: int):
+def draw_batch(key: jax.Array, clips: jax.Array, uv: jax.Array, visible: jax.Array, batch: int, k: int,
+               lengths: jax.Array | None = None):
     """A batch of `batch` clips (distinct when there are enough), k sorted frames of each
-    (`sample_frames`): clips [N, T_clip, H, W, C], uv [N, T_clip, 2], visible [N, T_clip] ->
+    (`sample_frames`): clips [N, T_clip, H, W, C], uv [N, T_clip, 2], visible [N, T_clip],
+    lengths int32 [N] (each clip's valid frames, the rest padding; None: all T_clip) ->
     ([B, k, H, W, C], [B, k, 2], [B, k]) and the indices (clip int32 [B], frames int32 [B, k])."""
     n, t_clip = clips.shape[:2]
+    lengths = jnp.full((n,), t_clip, jnp.int32) if lengths is None else lengths
     k_clip, k_frames = jax.random.split(key)
     idx = jax.random.choice(k_clip, n, (batch,), replace=n < batch).astype(jnp.int32)
-    frames = jax.vmap(lambda kk: sample_frames(kk, t_clip, k))(jax.random.split(k_frames, batch))  # [B, k]
+    frames = jax.vmap(lambda kk, m: sample_frames(kk, m, k, t_clip))(jax.random.split(k_frames, batch), lengths[idx])  # [B, k]
     rows = idx[:, None]
     return (clips[rows, frames], uv[rows, frames], visible[rows, frames]), (idx, frames)
 
 
 def make_gaze_step(cfg: GazeConfig):
-    """The jitted pretraining step `step(state, clips, uv, visible) -> (state, metrics)`.
+    """The jitted pretraining step `step(state, clips, uv, visible, lengths=None) -> (state, metrics)`.
 
     clips: [N, T_clip, H, W, C] float, the whole (device-resident) set of clips; uv [N, T_clip,
-    2] input pixels; visible bool [N, T_clip]. Each step splits the state's key into the next
+    2] input pixels; visible bool [N, T_clip]; lengths int32 [N] each clip's valid frames
+    (frames past it are padding and never drawn; None: every clip is T_clip long). Each step splits the state's key into the next
     key, a draw (cfg.batch clips, cfg.frames frames each, `draw_batch`) and stochastic depth.
     Metrics: gaze_loss's, "grad_norm", "lr" (this step's), "finite". The input state is
     donated (keep a host copy to reuse it). One compile per set of input shapes.
     """
     lr = gaze_schedule(cfg)
 
-    def step(state: GazeState, clips: jax.Array, uv: jax.Array, visible: jax.Array):
+    def step(state: GazeState, clips: jax.Array, uv: jax.Array, visible: jax.Array, lengths: jax.Array | None = None):
         opt = make_gaze_optimizer(cfg, state.params)
         want = (cfg.glc.image_size, cfg.glc.image_size, cfg.glc.in_channels)
         if clips.ndim != 5 or tuple(clips.shape[2:]) != want or uv.shape != (*clips.shape[:2], 2) \
@@ -259,7 +279,7 @@ def make_gaze_step(cfg: GazeConfig):
                              f"[N, T_clip]; got {clips.shape}, {uv.shape}, {visible.shape}")
         key, k_draw, k_drop = jax.random.split(state.key, 3)
         with jax.named_scope("draw"):
-            (c, u, v), _ = draw_batch(k_draw, clips, uv, visible, cfg.batch, cfg.frames)
+            (c, u, v), _ = draw_batch(k_draw, clips, uv, visible, cfg.batch, cfg.frames, lengths)
         k_drop = k_drop if cfg.stochastic_depth else None
         (loss, metrics), grads = jax.value_and_grad(gaze_loss, has_aux=True)(state.params, c, u, v, cfg, k_drop)
         with jax.named_scope("optimizer"):

@@ -98,6 +98,22 @@ def test_sample_frames():
     assert np.all(np.diff(short) >= 0) and short.min() >= 0 and short.max() < 3
 
 
+def test_sample_frames_of_padded_clips():
+    # Clips of a dataset are padded to one length; a clip's draw stays in its valid frames
+    # (distinct when it has 8 or more), with one compile for every length.
+    f = jax.jit(lambda k, n: gaze.sample_frames(k, n, 8, 20))
+    for i, n in enumerate((20, 9, 8, 3, 1)):
+        for k in jax.random.split(jax.random.PRNGKey(i), 10):
+            idx = np.asarray(f(k, n))
+            assert idx.shape == (8,) and idx.min() >= 0 and idx.max() < n
+            assert np.all(np.diff(idx) > 0) if n >= 8 else np.all(np.diff(idx) >= 0)
+    assert f._cache_size() == 1
+    clips, uv, vis = blob_clips(n=3, t=12)
+    (_, u, _), (idx, frames) = gaze.draw_batch(jax.random.PRNGKey(0), clips, uv, vis, 16, 8, jnp.array([12, 5, 9]))
+    assert np.all(np.asarray(frames) < np.array([12, 5, 9])[np.asarray(idx)][:, None])
+    np.testing.assert_array_equal(np.asarray(u), np.asarray(uv)[np.asarray(idx)[:, None], np.asarray(frames)])
+
+
 def test_config_validation():
     with pytest.raises(BadInput, match="frames"):
         gaze.GazeConfig(glc=TINY, frames=4)
