@@ -9,7 +9,7 @@
                                              in its own colour in every view where it is
                                              valid: DIR/exact.png, DIR/noisy.png and
                                              DIR/keypoints.json (counts)
-  video --task T --episodes N --out DIR      egocentric videos (render/videos.py) of N
+  video --task T --episodes N --out DIR      egocentric videos (train/videos.py) of N
                                              simulated demos (sim.record_all), the paper's
                                              appendix figure: one mp4 a demo, the raw wrist
                                              camera | the dynamic virtual camera at stage 1
@@ -46,10 +46,10 @@ from cpjax.progress import Progress
 from cpjax.render.egocentric import EgoConfig
 from cpjax.render.keypoints import KeypointConfig
 from cpjax.render.keypoints import keypoints as find_keypoints
-from cpjax.render.videos import shard_videos
 from cpjax.sim import generate, media, raycast
 from cpjax.sim.rollout import sample_episode
 from cpjax.sim.tasks import get_task
+from cpjax.train.videos import shard_videos
 
 
 def _parser() -> argparse.ArgumentParser:

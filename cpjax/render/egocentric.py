@@ -1,7 +1,7 @@
 """Egocentric frames from a dynamic virtual camera (the paper's "Egocentric Video Rendering"):
 the four cameras' cloud of one recorded instant, rendered from a perspective camera that
 follows the wrist camera, labelled with the end-effector's pixel. Pure, one frame at a time
-(vmap over frames and demos); `cpjax.render.videos` builds the datasets from demos.
+(vmap over frames and demos); `cpjax.train.videos` builds the datasets from demos.
 
 Why not the raw wrist camera: it is rigidly mounted on the hand, so the end-effector projects
 to one constant pixel in every frame (`wrist_frame` shows it) and a gaze model learns a

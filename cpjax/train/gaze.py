@@ -261,7 +261,7 @@ def draw_batch(key: jax.Array, clips: jax.Array, uv: jax.Array, visible: jax.Arr
 def make_gaze_step(cfg: GazeConfig):
     """The jitted pretraining step `step(state, clips, uv, visible, lengths=None) -> (state, metrics)`.
 
-    clips: [N, T_clip, H, W, C] float, the whole (device-resident) set of clips; uv [N, T_clip,
+    clips: [N, T_clip, H, W, C] float (float16 is read as float32), the whole (device-resident) set of clips; uv [N, T_clip,
     2] input pixels; visible bool [N, T_clip]; lengths int32 [N] each clip's valid frames
     (frames past it are padding and never drawn; None: every clip is T_clip long). Each step splits the state's key into the next
     key, a draw (cfg.batch clips, cfg.frames frames each, `draw_batch`) and stochastic depth.
@@ -280,6 +280,7 @@ def make_gaze_step(cfg: GazeConfig):
         key, k_draw, k_drop = jax.random.split(state.key, 3)
         with jax.named_scope("draw"):
             (c, u, v), _ = draw_batch(k_draw, clips, uv, visible, cfg.batch, cfg.frames, lengths)
+            c = c.astype(jnp.float32)  # clips may be stored in half precision (videos.Clips)
         k_drop = k_drop if cfg.stochastic_depth else None
         (loss, metrics), grads = jax.value_and_grad(gaze_loss, has_aux=True)(state.params, c, u, v, cfg, k_drop)
         with jax.named_scope("optimizer"):

@@ -144,8 +144,10 @@ def ensure_videos(root: str | os.PathLike, demos_root: str | os.PathLike, tasks:
 
 
 class Clips(NamedTuple):
-    """Training clips, padded to F frames: video float32 [N, F, S, S, 4] (RGB in [0, 1], depth
-    in cube units with -1 background), uv [N, F, 2], visible bool [N, F], lengths int32 [N]
+    """Training clips, padded to F frames: video float16 [N, F, S, S, 4] (RGB in [0, 1], depth
+    in cube units with -1 background; half precision halves what lives on the device: 600
+    clips of 144 frames at 128 x 128 are 11 GB, and float16 holds k / 255 to 1e-3 and depth to
+    5e-4 units, 0.25 mm), uv [N, F, 2], visible bool [N, F], lengths int32 [N]
     (valid frames), task int32 [N] (index into the tasks asked for), stage int32 [N] (0, 1)."""
 
     video: np.ndarray
@@ -180,7 +182,7 @@ def load_clips(root: str | os.PathLike, tasks: tuple[str, ...], episodes: tuple[
         if source == "wrist":
             rgb, depth, uv, vis = rgb[:, None], depth[:, None], uv[:, None], vis[:, None]
         ns = rgb.shape[1]
-        video = np.concatenate([rgb.astype(np.float32) / 255.0, depth[..., None]], -1)
+        video = np.concatenate([(rgb.astype(np.float32) / 255.0).astype(np.float16), depth[..., None].astype(np.float16)], -1)
         flat = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731  [E, stages, ...] -> [E stages, ...]
         parts.append((flat(video), flat(uv), flat(vis), np.repeat(d["frames"][start:stop], ns),
                       np.full(len(video) * ns, t, np.int32), np.tile(np.arange(ns, dtype=np.int32), len(video))))
@@ -198,12 +200,12 @@ def resize_clips(clips: Clips, size: int) -> Clips:
     """Clips at size x size: colour bilinear with antialiasing, depth nearest (no depth
     averaged with the background), uv scaled about pixel centres."""
     s = clips.video.shape[2]
-    rgb = np.asarray(jax.image.resize(jnp.asarray(clips.video[..., :3]), (*clips.video.shape[:2], size, size, 3),
+    rgb = np.asarray(jax.image.resize(jnp.asarray(clips.video[..., :3], jnp.float32), (*clips.video.shape[:2], size, size, 3),
                                       "linear", antialias=True))
     idx = np.clip(((np.arange(size) + 0.5) * s / size).astype(np.int64), 0, s - 1)
     depth = clips.video[:, :, idx][:, :, :, idx, 3:]
     uv = (clips.uv + 0.5) * (size / s) - 0.5
-    return clips._replace(video=np.concatenate([rgb, depth], -1), uv=uv.astype(np.float32))
+    return clips._replace(video=np.concatenate([rgb.astype(np.float16), depth], -1), uv=uv.astype(np.float32))
 
 
 __all__ = ["Clips", "EpisodeVideo", "MOTION_FIELDS", "SOURCES", "VideoError", "ensure_videos", "episode_video",

@@ -1,4 +1,4 @@
-"""Egocentric video datasets (`cpjax.render.videos`) from two simulated push_buttons demos
+"""Egocentric video datasets (`cpjax.train.videos`) from two simulated push_buttons demos
 (cpu_tiny physics, record_all, 48 x 48 cameras; simulated and compiled once for the module,
 tens of seconds on a small CPU), rendered once at EgoConfig(size=48) and shared:
 
@@ -26,10 +26,10 @@ from cpjax import config as cfglib
 from cpjax.errors import BadInput
 from cpjax.render import cameras as camlib
 from cpjax.render import egocentric as eg
-from cpjax.render import videos
 from cpjax.render import zbuffer
 from cpjax.sim import dataset
 from cpjax.train import data as tdata
+from cpjax.train import videos
 
 TASK = "push_buttons"
 CFG = eg.EgoConfig(size=48)
@@ -197,7 +197,7 @@ def test_a_frame_is_ego_frames_of_that_instant(vids, demos):
 def test_load_clips_virtual_and_wrist(made, vids):
     root, _ = made
     c = videos.load_clips(root, (TASK,), (0, 2))
-    assert c.video.shape == (4, 30, S, S, 4) and c.video.dtype == np.float32
+    assert c.video.shape == (4, 30, S, S, 4) and c.video.dtype == np.float16
     assert c.uv.shape == (4, 30, 2) and c.visible.shape == (4, 30)
     # Two clips a demo, stage 1 then stage 2.
     np.testing.assert_array_equal(c.stage, [0, 1, 0, 1])
@@ -206,8 +206,9 @@ def test_load_clips_virtual_and_wrist(made, vids):
     rgb, depth = c.video[..., :3], c.video[..., 3]
     assert rgb.min() >= 0.0 and rgb.max() <= 1.0 and rgb.max() > 0.5
     assert np.all((depth == zbuffer.BG_DEPTH) | (depth > 0)) and np.any(depth == zbuffer.BG_DEPTH)
-    np.testing.assert_allclose(rgb, vids["rgb"].reshape(4, 30, S, S, 3) / 255.0, atol=1e-6)
-    np.testing.assert_array_equal(depth, vids["depth"].reshape(4, 30, S, S))
+    # Half precision (Clips' video): k / 255 to within float16's half step at 1, depth rounded.
+    np.testing.assert_allclose(rgb, vids["rgb"].reshape(4, 30, S, S, 3) / 255.0, atol=2.5e-4)
+    np.testing.assert_array_equal(depth, vids["depth"].reshape(4, 30, S, S).astype(np.float16))
     np.testing.assert_array_equal(c.uv, vids["uv"].reshape(4, 30, 2))
     np.testing.assert_array_equal(c.visible, vids["visible"].reshape(4, 30))
     # The raw wrist camera: one clip a demo.
@@ -215,8 +216,8 @@ def test_load_clips_virtual_and_wrist(made, vids):
     assert w.video.shape == (2, 30, S, S, 4)
     np.testing.assert_array_equal(w.stage, [0, 0])
     np.testing.assert_array_equal(w.lengths, [20, 20])
-    np.testing.assert_allclose(w.video[..., :3], vids["wrist_rgb"] / 255.0, atol=1e-6)
-    np.testing.assert_array_equal(w.video[..., 3], vids["wrist_depth"])
+    np.testing.assert_allclose(w.video[..., :3], vids["wrist_rgb"] / 255.0, atol=2.5e-4)
+    np.testing.assert_array_equal(w.video[..., 3], vids["wrist_depth"].astype(np.float16))
     np.testing.assert_array_equal(w.uv, vids["wrist_uv"])
     # A sub-range of demos, and the same task twice: task indices follow the tuple asked for.
     one = videos.load_clips(root, (TASK,), (1, 2))
@@ -249,7 +250,8 @@ def test_resized_clips_keep_their_labels(made, size):
     for name in ("visible", "lengths", "task", "stage"):
         np.testing.assert_array_equal(getattr(r, name), getattr(c, name))
     rgb, depth = r.video[..., :3], r.video[..., 3]
-    assert rgb.min() >= -1e-6 and rgb.max() <= 1.0 + 1e-6
+    assert r.video.dtype == np.float16
+    assert rgb.min() >= -1e-3 and rgb.max() <= 1.0 + 1e-3
     # Depth is sampled, never averaged with the background: nearest source pixel.
     idx = np.clip(((np.arange(size) + 0.5) * S / size).astype(int), 0, S - 1)
     np.testing.assert_array_equal(depth, c.video[:, :, idx][:, :, :, idx, 3])
