@@ -330,11 +330,7 @@ def validate(cfg: Config) -> Config:
     for name, allowed in (("attention", layers.ATTENTION_IMPLS), ("remat_policy", tuple(layers.REMAT_POLICIES))):
         if getattr(cfg.net, name) not in allowed:
             raise ConfigError(f"malformed value for 'net.{name}': {getattr(cfg.net, name)!r} (one of {', '.join(allowed)})")
-    for path, value in flatten(cfg).items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            out = RANGES.get(path, Range()).refusal(value)
-            if out:
-                raise _bad(path, value, f"{out[0]}: {out[1]}" if out[1] else out[0])
+    check_ranges(cfg, RANGES)
     for name in ("cgc_stage2", "cgc_noisy"):  # switches of a term variant A does not have: say so, not ignore them
         if getattr(cfg.train, name) and cfg.variant not in CGC_VARIANTS:
             raise ConfigError(f"'train.{name}' is on but variant {cfg.variant} trains no L_cgc "
@@ -345,23 +341,61 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
     if cfg.train.warmup > cfg.train.steps:
         raise ConfigError(f"malformed value for 'train.warmup': {cfg.train.warmup} exceeds train.steps={cfg.train.steps}")
-    ctl = cfg.sim.control
-    for phase in ("arm_steps", "gripper_steps"):  # frames are recorded in whole chunks of a phase
+    check_sim(cfg.sim)
+    return cfg
+
+
+def check_ranges(cfg, ranges: dict) -> None:
+    """ConfigError naming the first number of a config dataclass (flattened paths, `flatten`)
+    outside its range in `ranges` (a path not listed: any finite number of its type)."""
+    for path, value in flatten(cfg).items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out = ranges.get(path, Range()).refusal(value)
+            if out:
+                raise _bad(path, value, f"{out[0]}: {out[1]}" if out[1] else out[0])
+
+
+def check_sim(sim: SimConfig) -> None:
+    """What a SimConfig's ranges cannot say: frames are recorded in whole chunks of a phase."""
+    ctl = sim.control
+    for phase in ("arm_steps", "gripper_steps"):
         if ctl.record_every and getattr(ctl, phase) % ctl.record_every:
             raise ConfigError(f"malformed value for 'sim.control.record_every': {ctl.record_every} must divide "
                               f"{phase}={getattr(ctl, phase)}")
+
+
+def assign(cfg, overrides: list[str]):
+    """`section.field=value` strings applied to any frozen config dataclass, unvalidated but
+    for the checks of its dataclasses' own __post_init__ (a ValueError there becomes a
+    ConfigError naming the field). Those see one field change at a time, so an override they
+    refuse is tried again after the others (steps=20 before warmup=2 is fine)."""
+    parsed = []
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"malformed override {_shown(item)}: expected section.field=value")
+        key, text = item.split("=", 1)
+        parsed.append((key.strip(), text.strip()))
+    pending, first_error = parsed, None
+    while pending:
+        refused = []
+        for key, text in pending:
+            try:
+                cfg = _set(cfg, key.split("."), text, key)
+            except ConfigError:
+                raise
+            except ValueError as e:
+                refused.append((key, text))
+                first_error = first_error or ConfigError(f"malformed value for {key!r}: {e}")
+        if len(refused) == len(pending):
+            raise first_error
+        pending, first_error = refused, None
     return cfg
 
 
 def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
     """Apply `section.field=value` strings, e.g. `sim.batch=8`, `sim.control.move_steps=80`,
     then `validate` the result."""
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"malformed override {_shown(item)}: expected section.field=value")
-        key, text = item.split("=", 1)
-        cfg = _set(cfg, key.strip().split("."), text.strip(), key.strip())
-    return validate(cfg)
+    return validate(assign(cfg, overrides))
 
 
 def check_flag(flag: str, value, allowed: Range):

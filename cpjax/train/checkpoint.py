@@ -239,7 +239,11 @@ def read_meta(path: str | os.PathLike) -> dict:
                         and isinstance(r.get("sha256"), str) for r in arrays.values())):
             raise CheckpointError(f"{f}: malformed checkpoint metadata (state file name or array records)")
     # A schema 1 meta.json may hold Infinity or NaN; read them as save writes them today.
-    meta["config"] = {**ADDED_FIELDS, **{k: _json_value(v) for k, v in meta["config"].items()}}
+    # Fields of a section the saved config has (a policy's train., net., sim.), so a checkpoint
+    # of another config (the gaze pretraining's) gets none of the policy's.
+    config = {k: _json_value(v) for k, v in meta["config"].items()}
+    sections = {k.split(".")[0] for k in config if "." in k}
+    meta["config"] = {**{k: v for k, v in ADDED_FIELDS.items() if k.split(".")[0] in sections}, **config}
     return meta
 
 
