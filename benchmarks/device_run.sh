@@ -19,6 +19,9 @@
 #     and metrics).
 #   cgccost: the train step with L_cgc against without (benchmarks/cgc_cost.py) at each CGC_CONFIGS size (default
 #     gpu_small and paper, batch CGC_BATCH=64) -> cgc_cost_CONFIG.json;
+#   glcfwd: GLC's forward at the paper's size, batch 512, bf16 and float32 (benchmarks/glc_forward.py) -> glc_forward.json;
+#   gaze: `python -m cpjax.train.pretrain_gaze --config gpu_small` end to end (GAZE_ARGS: more flags), its run in
+#     /tmp/gaze; report.json, metrics.jsonl and the log come back as gaze_report.json, gaze_metrics.jsonl, gaze.log;
 #   keepcache (last): JAX's compilation cache into $OUT/jaxcache.tgz.part-* (at most 30 MiB, parts of 15: each file back is at most 16 MiB);
 #     `cat /work/.device/N/jaxcache.tgz.part-* > .jaxcache.tgz` here and carry .jaxcache.tgz:
 #     the next machine of the same kind starts with every program compiled (MJX programs take
@@ -72,6 +75,12 @@ for job in "$@"; do
               done ;;
     cgccost) for c in ${CGC_CONFIGS:-gpu_small paper}; do timeout "${CGC_TIMEOUT:-200}" python3 benchmarks/cgc_cost.py --config $c \
                --batch "${CGC_BATCH:-64}" --iters 10 --out "$OUT/cgc_cost_$c.json" 2>&1 | grep -v -i warp | tail -4; done ;;
+    glcfwd) timeout "${GLCFWD_TIMEOUT:-240}" python3 benchmarks/glc_forward.py --out "$OUT/glc_forward.json" 2>&1 | grep -v -i warp | tail -6 ;;
+    gaze) r=""; [ -d /tmp/gaze/checkpoint ] && r=--resume  # a second call on the same machine continues the first
+          timeout "${GAZE_TIMEOUT:-560}" python3 -m cpjax.train.pretrain_gaze --config gpu_small --out /tmp/gaze --data /tmp/gaze_demos \
+            --videos /tmp/gaze_videos $r ${GAZE_ARGS:-} 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -i warp | tee /tmp/gaze.log | tail -n 3
+          tail -n 60 /tmp/gaze.log > "$OUT/gaze.log"; cp /tmp/gaze/report.json "$OUT/gaze_report.json" 2>/dev/null
+          cp /tmp/gaze/metrics.jsonl "$OUT/gaze_metrics.jsonl" 2>/dev/null ;;
     keepcache) if [ ! -d "$CACHE" ]; then echo "compilation cache: none at $CACHE (the jobs run wrote none)"; continue; fi
                tar czf /tmp/jaxcache.tgz -C "$CACHE" . && size=$(stat -c %s /tmp/jaxcache.tgz)
                if [ "$size" -le $((30 << 20)) ]; then split -b 15m /tmp/jaxcache.tgz "$OUT/jaxcache.tgz.part-"; fi
