@@ -16,7 +16,12 @@ field of view, so the virtual camera here is not rigid:
                it and the end-effector's projection moves ahead in the direction of motion;
                when the hand stops, the camera catches up and the projection returns;
   field of view `fov`, wider than the wrist camera's 60 degrees (human head-mounted video;
-               Ego4D's is about 90).
+               Ego4D's is about 90);
+  look offset  `look` > 0: each video's camera is turned about its own x and y axes by angles
+               drawn uniformly in [-look, look] degrees, fixed for the video (a head looks
+               near, not exactly at, the hands). Without it the end-effector sits near one
+               pixel on slow tasks (slide_block: 3.7 px median from the centre of a 64 px
+               video), so a constant prior is nearly as good as finding it (docs/gaze.md).
 
 The paper's own mechanism (the RVT renderer with the wrist camera's raw extrinsics) is not
 published in enough detail to copy; this one is ours (README, "Differences from the paper").
@@ -47,6 +52,7 @@ from cpjax.render import views as vw
 from cpjax.render import zbuffer
 
 WRIST = 3  # CAMERA_NAMES.index("wrist")
+LOOK_SEED = 26  # look offsets are a function of the episode index alone, so videos are reproducible
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +63,7 @@ class EgoConfig:
     fov: float = 90.0  # degrees, both axes (Ego4D's head-mounted cameras: about 90)
     pullback: float = 0.12  # metres behind the wrist camera along its optical axis
     lag_substeps: float = 200.0  # the follow's time constant, in physics substeps (docs/gaze.md: why 200)
+    look: float = 0.0  # degrees: each video's fixed random turn of the camera about its x and y axes (0: none)
     zoom: float = 4.0  # stage 2's cube: RVT-2's zoom about the keyframe target
     radius: int = 1  # the splat's radius in pixels (zbuffer.splat, "plus" kernel)
 
@@ -75,6 +82,7 @@ def check_ego_config(cfg: EgoConfig) -> None:
               (math.isfinite(cfg.pullback) and cfg.pullback >= 0, f"pullback must be >= 0 metres, got {cfg.pullback}"),
               (math.isfinite(cfg.lag_substeps) and cfg.lag_substeps >= 0,
                f"lag_substeps must be >= 0 (0: no lag), got {cfg.lag_substeps}"),
+              (math.isfinite(cfg.look) and 0.0 <= cfg.look <= 45.0, f"look must be in 0..45 degrees, got {cfg.look}"),
               (math.isfinite(cfg.zoom) and cfg.zoom >= 1.0, f"zoom must be >= 1, got {cfg.zoom}"),
               (0 <= cfg.radius <= 4, f"radius must be in 0..4 pixels, got {cfg.radius}"))
     for ok, msg in checks:
@@ -91,10 +99,28 @@ class EgoFrame(NamedTuple):
     visible: jax.Array  # bool [], in front of the camera, on the image (and, at stage 2, in the box)
 
 
-def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig) -> jax.Array:
+def look_offset(key: jax.Array, cfg: EgoConfig) -> jax.Array:
+    """A video's look offset [3, 3]: the turn about the camera's x axis (up-down) then its y
+    axis (left-right), each angle uniform in [-look, look] degrees (module docstring)."""
+    a, b = jnp.radians(jax.random.uniform(key, (2,), jnp.float32, -cfg.look, cfg.look))
+    ca, sa, cb, sb = jnp.cos(a), jnp.sin(a), jnp.cos(b), jnp.sin(b)
+    one, zero = jnp.float32(1.0), jnp.float32(0.0)
+    rx = jnp.array([[one, zero, zero], [zero, ca, -sa], [zero, sa, ca]])
+    ry = jnp.array([[cb, zero, sb], [zero, one, zero], [-sb, zero, cb]])
+    return rx @ ry
+
+
+def video_key(episode: jax.Array) -> jax.Array:
+    """The key of demo `episode`'s look offset: the same for both stages' videos."""
+    return jax.random.fold_in(jax.random.PRNGKey(LOOK_SEED), episode)
+
+
+def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig, key: jax.Array | None = None) -> jax.Array:
     """The dynamic virtual camera's poses along a video: wrist cam2world [T, 4, 4] (OpenCV, world
-    metres, in time order) -> [T, 4, 4]: the wrist's rotation, the pulled-back position
-    followed with a first-order lag starting at the first frame's (module docstring)."""
+    metres, in time order) -> [T, 4, 4]: the wrist's rotation (turned by the video's
+    `look_offset` drawn from `key`, needed when cfg.look > 0), the position pulled back along
+    the wrist's optical axis and followed with a first-order lag starting at the first frame's
+    (module docstring)."""
     rot = wrist_cam2world[:, :3, :3]
     target = wrist_cam2world[:, :3, 3] - cfg.pullback * rot[:, :, 2]  # back along the optical axis (+z)
     gain = jnp.float32(cfg.follow_gain(record_every))
@@ -104,7 +130,12 @@ def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig)
         return pos, pos
 
     _, pos = jax.lax.scan(follow, target[0], target)
-    return wrist_cam2world.at[:, :3, 3].set(pos)
+    out = wrist_cam2world.at[:, :3, 3].set(pos)
+    if cfg.look > 0:
+        if key is None:
+            raise ValueError("egocentric config: look > 0 needs the video's key (video_key)")
+        out = out.at[:, :3, :3].set(rot @ look_offset(key, cfg))
+    return out
 
 
 def _camera(rot_w: jax.Array, origin: jax.Array, cfg: EgoConfig) -> camlib.VirtualCamera:
@@ -179,4 +210,5 @@ def wrist_frame(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2wor
     return EgoFrame(jnp.round(jnp.clip(colour, 0, 255)).astype(jnp.uint8), d, uv, vis)
 
 
-__all__ = ["EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "virtual_poses", "wrist_frame", "WRIST"]
+__all__ = ["LOOK_SEED", "WRIST", "EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "look_offset", "video_key",
+           "virtual_poses", "wrist_frame"]

@@ -87,22 +87,28 @@ def _sim(name: str) -> SimConfig:
     return dataclasses.replace(cfgmod.preset(name).sim, record_all=True)
 
 
+# Each video's camera turned by up to 10 degrees (egocentric.EgoConfig.look): the end-effector's
+# pixel then varies between videos as well as along them (docs/gaze.md: the priors' median
+# error on slide_block rises from 3.4-3.7 px to 6.6-7.4 px of 64, on push_buttons from 6.8-7.2
+# to 11.1-11.3 px).
+LOOK = 10.0
+
 PRESETS = {
     # Two tasks, 16 + 4 demos each, 64 x 64 videos, GLC's cpu_tiny: data and training within
     # 10 minutes on 2 CPU cores (docs/gaze.md). 64 clips; 600 steps of 8 = 75 epochs.
-    "cpu_tiny": PretrainConfig("cpu_tiny", sim=_sim("cpu_tiny"), ego=eg.EgoConfig(size=64),
+    "cpu_tiny": PretrainConfig("cpu_tiny", sim=_sim("cpu_tiny"), ego=eg.EgoConfig(size=64, look=LOOK),
                                gaze=gaze.GazeConfig(glc=_glc("cpu_tiny"), batch=8, steps=600, peak_lr=1e-2, warmup=30,
                                                     sigma=1.0)),
     # The 3 core tasks, 100 + 25 demos, 128 x 128 videos, GLC's gpu_small: 600 clips, 15
     # epochs at batch 32 is 282 steps; 2000 here.
     "gpu_small": PretrainConfig("gpu_small", tasks=cfgmod.CORE_TASKS, episodes=100, val_episodes=25, log_every=50,
-                                ckpt_every=500, eval_batch=32, sim=_sim("gpu_small"), ego=eg.EgoConfig(size=128),
+                                ckpt_every=500, eval_batch=32, sim=_sim("gpu_small"), ego=eg.EgoConfig(size=128, look=LOOK),
                                 gaze=gaze.GazeConfig(glc=_glc("gpu_small"), batch=32, steps=2000, peak_lr=5e-3, warmup=100,
                                                      sigma=2.0)),
     # The paper: 18 tasks x 100 demos x 2 stages = 3,600 videos of 224 x 224 (resized to GLC's
     # 256), 15 epochs at batch 16 = 3,375 steps.
     "paper": PretrainConfig("paper", tasks="all", episodes=100, val_episodes=25, log_every=100, ckpt_every=500,
-                            eval_batch=16, sim=_sim("paper"), ego=eg.EgoConfig(size=224),
+                            eval_batch=16, sim=_sim("paper"), ego=eg.EgoConfig(size=224, look=LOOK),
                             gaze=gaze.GazeConfig(glc=_glc("paper"), batch=16, steps=3375, warmup=300)),
 }
 

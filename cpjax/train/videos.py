@@ -61,12 +61,13 @@ class EpisodeVideo(NamedTuple):
 
 @functools.partial(jax.jit, static_argnames=("cfg", "record_every"))
 def episode_video(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, ee_pos: jax.Array,
-                  target: jax.Array, cfg: eg.EgoConfig, record_every: int) -> EpisodeVideo:
+                  target: jax.Array, episode: jax.Array, cfg: eg.EgoConfig, record_every: int) -> EpisodeVideo:
     """One demo's videos. rgb uint8 [F, 4, H, W, 3], depth [F, 4, H, W] metres, intrinsics
     [F, 4, 3, 3], cam2world [F, 4, 4, 4] (the four cameras at every frame, in time order),
-    ee_pos [F, 3] and target [F, 3] (world metres; the keyframe each frame heads to)."""
+    ee_pos [F, 3] and target [F, 3] (world metres; the keyframe each frame heads to), episode
+    int32 [] (the demo's index: its look offset, `egocentric.video_key`)."""
     wc = cam2world[:, eg.WRIST]
-    vp = eg.virtual_poses(wc, record_every, cfg)
+    vp = eg.virtual_poses(wc, record_every, cfg, eg.video_key(episode))
     frame = functools.partial(eg.ego_frames, cfg=cfg)
     ego = jax.lax.map(lambda a: frame(*a), (rgb, depth, intrinsics, cam2world, vp, ee_pos, target))  # [F, 2, ...]
     wrist = jax.vmap(functools.partial(eg.wrist_frame, cfg=cfg))(rgb[:, eg.WRIST], depth[:, eg.WRIST],
@@ -88,7 +89,7 @@ def shard_videos(demos: dict[str, np.ndarray], cfg: eg.EgoConfig, record_every: 
     for i in range(e):
         v = episode_video(flat(demos["motion_rgb"])[i], flat(demos["motion_depth"])[i],
                           flat(demos["motion_intrinsics"])[i], flat(demos["motion_cam2world"])[i],
-                          flat(demos["ee_pos"])[i], flat(target)[i], cfg, record_every)
+                          flat(demos["ee_pos"])[i], flat(target)[i], np.int32(demos["episode"][i]), cfg, record_every)
         v = jax.device_get(v)
         row = {"rgb": v.ego.rgb, "depth": v.ego.depth, "uv": v.ego.uv, "visible": v.ego.visible,
                "wrist_rgb": v.wrist.rgb, "wrist_depth": v.wrist.depth, "wrist_uv": v.wrist.uv,

@@ -223,11 +223,10 @@ def test_virtual_poses_rotation_pullback_and_lag():
 
 
 def test_raw_wrist_label_barely_moves_virtual_label_does(demos, rendered):
-    # The motivation: the wrist camera rides on the hand, so the TCP projects to about one
-    # pixel all demo long, while the virtual camera's lag moves the label across the image.
-    # Measured (48 px): the wrist label's spread (RMS distance to its mean) is 0.8-1.5 px,
-    # all of it in fast motions (the demos' ee_pos is a substep ahead of the rendered pose:
-    # 1.6 cm a substep at full speed), the virtual label's 4-11 px. 3x is the margin.
+    # The motivation: the wrist camera rides on the hand, so the TCP projects to one pixel
+    # all demo long (up to float rounding and the fingers' small sway of the TCP, as images
+    # and end-effector are of one instant), while the virtual camera's lag moves the label
+    # across the image (several pixels at 48 px). 3x is the margin.
     wf = jax.jit(jax.vmap(lambda *a: eg.wrist_frame(*a, cfg=CFG)))
     for r in rendered:
         ep = r["ep"]
@@ -255,8 +254,39 @@ def test_raw_wrist_label_barely_moves_virtual_label_does(demos, rendered):
     np.testing.assert_array_equal(small.depth, np.asarray(full.depth)[1::2, 1::2])
 
 
+def test_look_offset_turns_each_video_by_a_fixed_bounded_rotation():
+    rng = np.random.default_rng(3)
+    t = 6
+    rots = np.stack([_rot(rng) for _ in range(t)])
+    c2w = _c2w(rots, rng.uniform(-0.3, 0.3, (t, 3)) + [0.2, 0.0, 1.0])
+    plain = np.asarray(eg.virtual_poses(c2w, RECORD_EVERY, eg.EgoConfig()))
+    cfg = eg.EgoConfig(look=10.0)
+    with pytest.raises(ValueError, match="look > 0 needs the video's key"):
+        eg.virtual_poses(c2w, RECORD_EVERY, cfg)
+    angles = []
+    for episode in range(20):
+        vp = np.asarray(eg.virtual_poses(c2w, RECORD_EVERY, cfg, eg.video_key(episode)))
+        # The position is the plain chase camera's: the turn is about the camera's own centre.
+        np.testing.assert_allclose(vp[:, :3, 3], plain[:, :3, 3], atol=1e-6)
+        # One rotation R for the whole video, in the camera's frame: wrist rot @ R.
+        r = np.einsum("tji,tjk->tik", rots, vp[:, :3, :3])
+        np.testing.assert_allclose(r, np.broadcast_to(r[0], r.shape), atol=1e-5)
+        np.testing.assert_allclose(r[0] @ r[0].T, np.eye(3), atol=1e-5)
+        # R = Rx(a) Ry(b): its third column is the new optical axis (sin b, -sin a cos b, cos a cos b).
+        b = np.degrees(np.arcsin(r[0][0, 2]))
+        a = np.degrees(np.arctan2(-r[0][1, 2], r[0][2, 2]))
+        assert abs(a) <= 10.0 + 1e-3 and abs(b) <= 10.0 + 1e-3
+        angles.append((a, b))
+        # Reproducible: the same episode gives the same turn.
+        again = np.asarray(eg.virtual_poses(c2w, RECORD_EVERY, cfg, eg.video_key(episode)))
+        np.testing.assert_array_equal(vp, again)
+    angles = np.array(angles)
+    # Spread over the range (uniform on [-10, 10]: std 5.8 degrees), different per episode.
+    assert np.all(angles.std(0) > 3.0) and len(np.unique(np.round(angles, 4), axis=0)) == 20
+
+
 @pytest.mark.parametrize("field, value", [
-    ("size", 4), ("size", 2048), ("fov", 0.0), ("fov", 180.0), ("fov", float("nan")), ("pullback", -0.01),
+    ("look", -1.0), ("look", 50.0), ("look", float("nan")), ("size", 4), ("size", 2048), ("fov", 0.0), ("fov", 180.0), ("fov", float("nan")), ("pullback", -0.01),
     ("pullback", float("inf")), ("lag_substeps", -1.0), ("lag_substeps", float("nan")), ("zoom", 0.5),
     ("zoom", float("inf")), ("radius", -1), ("radius", 5),
 ])
