@@ -75,7 +75,7 @@ for job in "$@"; do
               done ;;
     cgccost) for c in ${CGC_CONFIGS:-gpu_small paper}; do timeout "${CGC_TIMEOUT:-200}" python3 benchmarks/cgc_cost.py --config $c \
                --batch "${CGC_BATCH:-64}" --iters 10 --out "$OUT/cgc_cost_$c.json" 2>&1 | grep -v -i warp | tail -4; done ;;
-    glcfwd) timeout "${GLCFWD_TIMEOUT:-240}" python3 benchmarks/glc_forward.py --out "$OUT/glc_forward.json" 2>&1 | grep -v -i warp | tail -6 ;;
+    glcfwd) timeout "${GLCFWD_TIMEOUT:-240}" python3 benchmarks/glc_forward.py --out "$OUT/glc_forward.json" ${GLCFWD_ARGS:-} 2>&1 | grep -v -i warp | tail -6 ;;
     gaze) r=""; [ -d /tmp/gaze/checkpoint ] && r=--resume  # a second call on the same machine continues the first
           timeout "${GAZE_TIMEOUT:-560}" python3 -m cpjax.train.pretrain_gaze --config gpu_small --out /tmp/gaze --data /tmp/gaze_demos \
             --videos /tmp/gaze_videos $r ${GAZE_ARGS:-} 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -i warp | tee /tmp/gaze.log | tail -n 3
