@@ -16,7 +16,7 @@ from cpjax.nets import layers
 from cpjax.render import __main__ as render_cli
 from cpjax.sim import __main__ as sim_cli
 from cpjax.sim.tasks import TASKS, get_task
-from cpjax.train import evaluate, pipeline
+from cpjax.train import evaluate, pipeline, pretrain_gaze
 
 # 800 cases in all, a few seconds on two cores: each is argparse and dataclass work.
 FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -115,6 +115,26 @@ def test_train_config_of_args(name, overrides):
     if cfg is not None:
         _accepted(cfg)
         assert cfg.train.task_list
+
+
+GAZE_FLAT = cfgmod.flatten(pretrain_gaze.PRESETS["cpu_tiny"])
+GAZE_OVERRIDES = st.lists(st.one_of(
+    st.sampled_from(sorted(GAZE_FLAT.items())).flatmap(lambda kv: st.one_of(
+        st.just(kv[1]), st.integers(0, 64), st.floats(0, 2).map(lambda x: round(x, 3))).map(lambda v: f"{kv[0]}={v}")),
+    st.builds(lambda k, v: f"{k}={v}", st.one_of(st.sampled_from(list(GAZE_FLAT)), KEYS), VALUES),
+), max_size=3)
+
+
+@settings(FUZZ, max_examples=150)
+@given(name=st.one_of(*[st.sampled_from(list(pretrain_gaze.PRESETS))] * 3, st.text(max_size=8)), overrides=GAZE_OVERRIDES)
+def test_pretrain_gaze_config_of_args(name, overrides):
+    # The gaze pretraining's presets and --set: a config it can run, or one line.
+    cfg = _outcome(pretrain_gaze.config_of_args, name, overrides)
+    if cfg is not None:
+        event("accepted")
+        assert cfg.task_list and all(t in TASKS for t in cfg.task_list)
+        assert cfg.sim.record_all and cfg.sim.control.record_every > 0
+        assert cfgmod.flatten(cfg)  # every field still a plain value
 
 
 @settings(FUZZ, max_examples=150)
