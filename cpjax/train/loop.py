@@ -43,11 +43,14 @@ def _scalars(m: dict) -> dict:
     return {k: (bool(v) if v.dtype == bool else float(v)) for k, v in m.items()}
 
 
-def check_start(cfg, out_dir, resume: bool) -> dict | None:
+def check_start(cfg, out_dir, resume: bool, allowed: tuple[str, ...] = checkpoint.RESUMABLE_DIFFERENCES,
+                steps: tuple[str, int] | None = None) -> dict | None:
     """Refuse, before any work (demos, compilation), a run that could not start or finish
     writing: `out_dir` not a writable directory; with `resume`, no checkpoint there, one of
-    another config (`checkpoint.check_config`), or one already past train.steps; without it,
-    a checkpoint already there. Returns the checkpoint's metadata when resuming."""
+    another config (`checkpoint.check_config` with the differences `allowed`), or one already
+    past the run's steps (`steps`: (field name, value), default ("train.steps",
+    cfg.train.steps)); without it, a checkpoint already there. Returns the checkpoint's
+    metadata when resuming. The gaze pretraining's command uses it too."""
     out = cli.check_dir(out_dir, "--out")
     ckpt = out / CKPT_NAME
     if not resume:
@@ -55,14 +58,15 @@ def check_start(cfg, out_dir, resume: bool) -> dict | None:
             raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
         return None
     meta = checkpoint.read_meta(ckpt)
-    checkpoint.check_config(meta, cfg, ckpt)
-    if meta["step"] > cfg.train.steps:
-        raise checkpoint.CheckpointError(f"{ckpt} is at step {meta['step']}, past train.steps={cfg.train.steps}: "
-                                         "set train.steps to at least that to resume it")
+    checkpoint.check_config(meta, cfg, ckpt, allowed)
+    name, total = steps or ("train.steps", cfg.train.steps)
+    if meta["step"] > total:
+        raise checkpoint.CheckpointError(f"{ckpt} is at step {meta['step']}, past {name}={total}: "
+                                         f"set {name} to at least that to resume it")
     return meta
 
 
-def _keep_logged_steps(log: Path, last: int) -> None:
+def keep_logged_steps(log: Path, last: int) -> None:
     """metrics.jsonl without the lines of steps after `last` (the checkpoint a run resumes
     from): the steps a killed run logged after its last checkpoint are trained again."""
     if not log.exists():
@@ -97,7 +101,7 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     writer = is_writer()  # in a multi-process run, process 0 writes
     if writer:
         out.mkdir(parents=True, exist_ok=True)
-        _keep_logged_steps(out / METRICS_NAME, int(local_value(state.step)))
+        keep_logged_steps(out / METRICS_NAME, int(local_value(state.step)))
     state = replicate(state, mesh)
     samples, index = replicate(samples, mesh), replicate(index, mesh)
     step_fn = make_train_step(cfg, mesh, state.params)

@@ -51,11 +51,11 @@ from cpjax.progress import Progress
 from cpjax.render import egocentric as eg
 from cpjax.sim.config import SimConfig
 from cpjax.sim.tasks import get_task
-from cpjax.train import checkpoint, data, gaze
+from cpjax.train import checkpoint, data, gaze, loop
 from cpjax.train import videos as vid
 
-CKPT_NAME = "checkpoint"
-METRICS_NAME = "metrics.jsonl"
+CKPT_NAME = loop.CKPT_NAME  # the same layout as a policy run
+METRICS_NAME = loop.METRICS_NAME
 REPORT_NAME = "report.json"
 THRESHOLDS = (0.02, 0.05, 0.10)  # "within 2 / 5 / 10% of the image width"
 
@@ -214,18 +214,6 @@ def mean_pixel(clips: vid.Clips) -> np.ndarray:
 # ----------------------------------------------------------------------------- the run
 
 
-def _check_start(cfg: PretrainConfig, out: Path, resume: bool):
-    cli.check_dir(out, "--out")
-    ckpt = out / CKPT_NAME
-    if not resume:
-        if ckpt.exists():
-            raise checkpoint.CheckpointError(f"{ckpt} exists: pass --resume to continue it, or choose another --out")
-        return None
-    meta = checkpoint.read_meta(ckpt)
-    checkpoint.check_config(meta, cfg, ckpt, RESUMABLE)
-    return meta
-
-
 def _scalars(m: dict) -> dict:
     return {k: (bool(v) if np.asarray(v).dtype == bool else float(v)) for k, v in jax.device_get(m).items()}
 
@@ -241,9 +229,7 @@ def train(cfg: PretrainConfig, train_clips: vid.Clips, out: Path, resume: bool, 
     if resume:
         state = jax.tree.map(jnp.asarray, checkpoint.restore(out / CKPT_NAME, state, cfg, RESUMABLE))
         start = int(state.step)
-        if log.exists():  # steps logged after the checkpoint are trained again
-            kept = [x for x in log.read_text().splitlines() if x.strip() and json.loads(x).get("step", 0) <= start]
-            io.write_text(log, "".join(x + "\n" for x in kept))
+        loop.keep_logged_steps(log, start)  # steps logged after the checkpoint are trained again
     else:
         start = 0
         out.mkdir(parents=True, exist_ok=True)
@@ -282,7 +268,7 @@ def run(args) -> int:
     n_demos = cfg.episodes + cfg.val_episodes
     demos_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(tasks, n_demos, cfg.demo_seed, cfg.sim)
     videos_dir = Path(args.videos) if args.videos else Path("data/videos") / _key(cfg, "videos")
-    _check_start(cfg, out, args.resume)
+    loop.check_start(cfg, out, args.resume, RESUMABLE, ("gaze.steps", cfg.gaze.steps))
     cli.check_dir(demos_dir, "--data")
     cli.check_dir(videos_dir, "--videos")
     t0 = time.time()
