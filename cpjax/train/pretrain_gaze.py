@@ -142,10 +142,10 @@ def config_of_args(name: str, overrides: list[str]) -> PretrainConfig:
     return cfg
 
 
-def _key(cfg: PretrainConfig, what: str) -> str:
-    blob = json.dumps({"what": what, "sim": dataclasses.asdict(cfg.sim), "ego": dataclasses.asdict(cfg.ego),
-                       "tasks": cfg.task_list, "episodes": cfg.episodes + cfg.val_episodes, "seed": cfg.demo_seed,
-                       "code": data._simulator_fingerprint()}, sort_keys=True, default=str)
+def videos_key(demo_key: str, ego: eg.EgoConfig) -> str:
+    """A short hash naming the videos of the demos `demo_key` (`data.demo_key`: tasks, count,
+    seed, simulator config and code) rendered with `ego`."""
+    blob = json.dumps({"demos": demo_key, "ego": dataclasses.asdict(ego)}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -165,16 +165,17 @@ def windows(length: int, k: int) -> np.ndarray:
 def predict(params, clips: vid.Clips, g: glclib.GLCConfig, batch: int) -> np.ndarray:
     """The saliency argmax of every valid frame in input pixels: float32 [N, F, 2] (NaN on
     padding). One compile: windows of g.frames frames go through in batches of `batch`."""
-    fwd = jax.jit(lambda p, x: gaze.argmax_pixels(glclib.glc(p, x, g).saliency))
+    # The argmax on the saliency grid, back to input pixels: to_saliency_pixels's map with the
+    # two sizes swapped.
+    fwd = jax.jit(lambda p, x: gaze.to_saliency_pixels(gaze.argmax_pixels(glclib.glc(p, x, g).saliency),
+                                                       g.saliency_shape[2], g.image_size))
     rows = [(i, w) for i, n in enumerate(clips.lengths) for w in windows(int(n), g.frames)]
     out = np.full((*clips.uv.shape[:2], 2), np.nan, np.float32)
-    h_out = g.saliency_shape[2]
     for s in range(0, len(rows), batch):
         part = rows[s:s + batch]
         pad = part + [part[-1]] * (batch - len(part))
         x = np.stack([clips.video[i, w] for i, w in pad])
-        pred = np.asarray(fwd(params, jnp.asarray(x)))[:len(part)]  # [b, k, 2] grid pixels
-        pred = (pred + 0.5) * (g.image_size / h_out) - 0.5  # back to input pixels
+        pred = np.asarray(fwd(params, jnp.asarray(x)))[:len(part)]  # [b, k, 2] input pixels
         for (i, w), p in zip(part, pred):
             out[i, w] = p
     return out
@@ -192,9 +193,9 @@ def error_stats(err: np.ndarray, width: int) -> dict:
 def evaluate(params, clips: vid.Clips, train_mean: np.ndarray, g: glclib.GLCConfig, batch: int,
              tasks: tuple[str, ...]) -> dict:
     """{"all" | task: {"model" | "centre" | "train_mean": error_stats}} over the frames of
-    `clips` where the end-effector is in view."""
+    `clips` where the end-effector is in view (never padding: `videos.Clips`)."""
     pred = predict(params, clips, g, batch)
-    valid = clips.visible & (np.arange(clips.uv.shape[1])[None] < clips.lengths[:, None])
+    valid = clips.visible
     centre = np.full(2, 0.5 * g.image_size - 0.5, np.float32)
     res = {}
     for name, sel in [("all", np.ones(len(clips.task), bool))] + [(t, clips.task == i) for i, t in enumerate(tasks)]:
@@ -207,8 +208,8 @@ def evaluate(params, clips: vid.Clips, train_mean: np.ndarray, g: glclib.GLCConf
 
 
 def mean_pixel(clips: vid.Clips) -> np.ndarray:
-    valid = clips.visible & (np.arange(clips.uv.shape[1])[None] < clips.lengths[:, None])
-    return clips.uv[valid].mean(0) if valid.any() else np.full(2, np.nan, np.float32)
+    """The mean end-effector pixel over the frames where it is in view (NaN if none)."""
+    return clips.uv[clips.visible].mean(0) if clips.visible.any() else np.full(2, np.nan, np.float32)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -266,8 +267,9 @@ def run(args) -> int:
     tasks = cfg.task_list
     out = Path(args.out or f"runs/gaze_{cfg.name}")
     n_demos = cfg.episodes + cfg.val_episodes
-    demos_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(tasks, n_demos, cfg.demo_seed, cfg.sim)
-    videos_dir = Path(args.videos) if args.videos else Path("data/videos") / _key(cfg, "videos")
+    demo_key = data.demo_key(tasks, n_demos, cfg.demo_seed, cfg.sim)
+    demos_dir = Path(args.data) if args.data else Path("data/demos") / demo_key
+    videos_dir = Path(args.videos) if args.videos else Path("data/videos") / videos_key(demo_key, cfg.ego)
     loop.check_start(cfg, out, args.resume, RESUMABLE, ("gaze.steps", cfg.gaze.steps))
     cli.check_dir(demos_dir, "--data")
     cli.check_dir(videos_dir, "--videos")
@@ -300,14 +302,11 @@ def run(args) -> int:
               "demo_seconds": round(t_demos, 1), "video_seconds": round(t_videos, 1), "train_seconds": round(t_train, 1),
               "train_clips_per_second": round(rate, 1), "final_loss": last.get("loss")}
     t_eval = time.time()
-    means = {}
     for source in vid.SOURCES:
         tr = train_clips if source == "virtual" else vid.load_clips(videos_dir, tasks, split["train"], source, size)
-        means[source] = mean_pixel(tr)
         val = vid.load_clips(videos_dir, tasks, split["val"], source, size)
-        report[source] = evaluate(state.params, val, means[source], cfg.gaze.glc, cfg.eval_batch, tasks)
+        report[source] = evaluate(state.params, val, mean_pixel(tr), cfg.gaze.glc, cfg.eval_batch, tasks)
         report[source]["val_clips"] = len(val.task)
-        del tr
     report["eval_seconds"] = round(time.time() - t_eval, 1)
     report["total_seconds"] = round(time.time() - t0, 1)
     text = io.dumps(report)

@@ -148,7 +148,7 @@ class Clips(NamedTuple):
     """Training clips, padded to F frames: video float16 [N, F, S, S, 4] (RGB in [0, 1], depth
     in cube units with -1 background; half precision halves what lives on the device: 600
     clips of 144 frames at 128 x 128 are 11 GB, and float16 holds k / 255 to 1e-3 and depth to
-    5e-4 units, 0.25 mm), uv [N, F, 2], visible bool [N, F], lengths int32 [N]
+    5e-4 units, 0.25 mm), uv [N, F, 2], visible bool [N, F] (False on padding), lengths int32 [N]
     (valid frames), task int32 [N] (index into the tasks asked for), stage int32 [N] (0, 1)."""
 
     video: np.ndarray
