@@ -30,3 +30,18 @@ def pytest_collection_modifyitems(config, items):
         item.add_marker(pytest.mark.xdist_group(group(item)))
     rank = {p: i for i, p in enumerate(FIRST)}
     items.sort(key=lambda it: rank.get(it.nodeid.split("::")[0], len(FIRST)))
+
+
+@pytest.fixture(scope="session")
+def record_all_demos(tmp_path_factory):
+    """The root of a dataset of two push_buttons demos (seed 0) recorded with every camera
+    along motions (cpu_tiny physics, sim.record_all, 48 x 48 cameras, batch 2). The egocentric
+    and video tests read it (never write it), so a worker simulates it once for both."""
+    import dataclasses
+
+    from cpjax import config as cfglib
+    from cpjax.train import data as tdata
+
+    base = cfglib.preset("cpu_tiny").sim
+    sim = dataclasses.replace(base, record_all=True, batch=2, scene=dataclasses.replace(base.scene, image_size=48))
+    return tdata.ensure_demos(tmp_path_factory.mktemp("record_all") / "demos", ("push_buttons",), 2, 0, sim)

@@ -1,5 +1,5 @@
 """The dynamic virtual camera (`cpjax.render.egocentric`) on two simulated push_buttons demos
-(cpu_tiny physics, record_all, 48 x 48 cameras; simulated and compiled once for the module,
+(cpu_tiny physics, record_all, 48 x 48 cameras; conftest's record_all_demos, simulated once a worker,
 tens of seconds on a small CPU) and on planted camera paths:
 
   - the end-effector label is where the rendered cloud has the end-effector: checked against
@@ -31,26 +31,19 @@ from cpjax.render import views as vw
 from cpjax.render import zbuffer
 from cpjax.schema import PROPRIO
 from cpjax.sim import dataset
-from cpjax.train import data as tdata
 
 TASK = "push_buttons"
 CFG = eg.EgoConfig(size=48)
 _, HALF = cl.cube_frame()  # metres per cube unit (0.5)
 
 
-def _sim():
-    base = cfglib.preset("cpu_tiny").sim
-    return dataclasses.replace(base, record_all=True, batch=2, scene=dataclasses.replace(base.scene, image_size=48))
-
-
-SIM = _sim()
-RECORD_EVERY = SIM.control.record_every  # 25
+# The demos (conftest's record_all_demos: cpu_tiny physics, every camera, 48 px) record every 25 substeps.
+RECORD_EVERY = cfglib.preset("cpu_tiny").sim.control.record_every  # 25
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    root = tdata.ensure_demos(tmp_path_factory.mktemp("ego") / "demos", (TASK,), 2, 0, SIM)
-    return dataset.load_task(root, TASK)
+def demos(record_all_demos):
+    return dataset.load_task(record_all_demos, TASK)
 
 
 def _episode(d, e):

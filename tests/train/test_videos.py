@@ -1,5 +1,5 @@
 """Egocentric video datasets (`cpjax.train.videos`) from two simulated push_buttons demos
-(cpu_tiny physics, record_all, 48 x 48 cameras; simulated and compiled once for the module,
+(cpu_tiny physics, record_all, 48 x 48 cameras; conftest's record_all_demos, simulated once a worker,
 tens of seconds on a small CPU), rendered once at EgoConfig(size=48) and shared:
 
   - ensure_videos writes a checksummed dataset with the fields and shapes of the module
@@ -28,7 +28,6 @@ from cpjax.render import cameras as camlib
 from cpjax.render import egocentric as eg
 from cpjax.render import zbuffer
 from cpjax.sim import dataset
-from cpjax.train import data as tdata
 from cpjax.train import videos
 
 TASK = "push_buttons"
@@ -36,18 +35,13 @@ CFG = eg.EgoConfig(size=48)
 S = CFG.size
 
 
-def _sim():
-    base = cfglib.preset("cpu_tiny").sim
-    return dataclasses.replace(base, record_all=True, batch=2, scene=dataclasses.replace(base.scene, image_size=48))
-
-
-SIM = _sim()
-RECORD_EVERY = SIM.control.record_every  # 25
+# The demos (conftest's record_all_demos: cpu_tiny physics, every camera, 48 px) record every 25 substeps.
+RECORD_EVERY = cfglib.preset("cpu_tiny").sim.control.record_every  # 25
 
 
 @pytest.fixture(scope="module")
-def demos_root(tmp_path_factory):
-    return tdata.ensure_demos(tmp_path_factory.mktemp("videos") / "demos", (TASK,), 2, 0, SIM)
+def demos_root(record_all_demos):
+    return record_all_demos
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +197,8 @@ def test_load_clips_virtual_and_wrist(made, vids):
     np.testing.assert_array_equal(c.stage, [0, 1, 0, 1])
     np.testing.assert_array_equal(c.task, [0, 0, 0, 0])
     np.testing.assert_array_equal(c.lengths, [20, 20, 20, 20])
+    # Padding is never visible (pretrain_gaze's evaluation and mean prior count visible frames only).
+    assert not c.visible[np.arange(30)[None] >= c.lengths[:, None]].any()
     rgb, depth = c.video[..., :3], c.video[..., 3]
     assert rgb.min() >= 0.0 and rgb.max() <= 1.0 and rgb.max() > 0.5
     assert np.all((depth == zbuffer.BG_DEPTH) | (depth > 0)) and np.any(depth == zbuffer.BG_DEPTH)
@@ -216,6 +212,7 @@ def test_load_clips_virtual_and_wrist(made, vids):
     assert w.video.shape == (2, 30, S, S, 4)
     np.testing.assert_array_equal(w.stage, [0, 0])
     np.testing.assert_array_equal(w.lengths, [20, 20])
+    assert not w.visible[np.arange(30)[None] >= w.lengths[:, None]].any()
     np.testing.assert_allclose(w.video[..., :3], vids["wrist_rgb"] / 255.0, atol=2.5e-4)
     np.testing.assert_array_equal(w.video[..., 3], vids["wrist_depth"].astype(np.float16))
     np.testing.assert_array_equal(w.uv, vids["wrist_uv"])
