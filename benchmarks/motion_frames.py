@@ -30,16 +30,13 @@ def measure(task, sim, episodes: int) -> dict:
     t = time.perf_counter()
     fn = generate.demo_programs([task], sim, episodes)[0]
     compile_s = time.perf_counter() - t
-    shards = generate.demo_shards(task, sim, sim.batch, 0, fn)  # one batch, run once untimed
-    first = next(shards)
+    next(generate.demo_shards(task, sim, sim.batch, 0, fn))  # one batch, untimed
     t = time.perf_counter()
     n, nbytes = 0, 0
-    for shard in generate.demo_shards(task, sim, episodes, 1, fn):
-        jax.block_until_ready(shard)
+    for shard in generate.demo_shards(task, sim, episodes, 1, fn):  # host arrays: each batch has finished
         n += len(shard["episode"])
         nbytes += sum(a.nbytes for a in shard.values())
     seconds = time.perf_counter() - t
-    del first
     return {"compile_s": round(compile_s, 1), "demos": n, "seconds": round(seconds, 1),
             "demos_per_s": round(n / seconds, 3), "mb_per_demo": round(nbytes / n / 1e6, 2)}
 

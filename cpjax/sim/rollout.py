@@ -111,17 +111,13 @@ def _motion_observer(world: scene.World, st: EnvState, rb: robot.Robot, cfg: Sim
     # reads, so those lag qpos by one substep, while tcp_pose reads qpos: recompute the poses
     # and cameras from qpos first (mjx.kinematics, mjx.camlight), so the images and the
     # end-effector are of one instant (on a fast motion a substep moves the hand about 1 cm).
-    if cfg.record_all:
-        def obs(d):
-            d = mjx.camlight(m, mjx.kinematics(m, d))
-            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
-            return MotionFrames(fr.rgb, fr.depth, fr.K, fr.cam2world, _proprio(world, d, st.k), robot.tcp_pose(d, rb)[0])
-
-        return obs
     wrist = (CAMERA_NAMES.index("wrist"),)
 
     def obs(d):
         d = mjx.camlight(m, mjx.kinematics(m, d))
+        if cfg.record_all:
+            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
+            return MotionFrames(fr.rgb, fr.depth, fr.K, fr.cam2world, _proprio(world, d, st.k), robot.tcp_pose(d, rb)[0])
         fr = raycast.render(world, d, st.ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
         return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], robot.tcp_pose(d, rb)[0])
 
