@@ -19,6 +19,8 @@
 #     and metrics).
 #   cgccost: the train step with L_cgc against without (benchmarks/cgc_cost.py) at each CGC_CONFIGS size (default
 #     gpu_small and paper, batch CGC_BATCH=64) -> cgc_cost_CONFIG.json;
+#   dualinfer: inference of variants A and F (benchmarks/dual_inference.py) at DUALINFER_CONFIG (gpu_small), batches 1 and 512;
+#   variantsteps: the train step of variants VSTEPS_VARIANTS (A,E,F,C) at VSTEPS_CONFIG (gpu_small), benchmarks/variant_steps.py;
 #   glcfwd: GLC's forward at the paper's size, batch 512, bf16 and float32 (benchmarks/glc_forward.py) -> glc_forward.json;
 #   gaze: `python -m cpjax.train.pretrain_gaze --config gpu_small` end to end (GAZE_ARGS: more flags), its run in
 #     /tmp/gaze; report.json, metrics.jsonl and the log come back as gaze_report.json, gaze_metrics.jsonl, gaze.log;
@@ -75,6 +77,10 @@ for job in "$@"; do
               done ;;
     cgccost) for c in ${CGC_CONFIGS:-gpu_small paper}; do timeout "${CGC_TIMEOUT:-200}" python3 benchmarks/cgc_cost.py --config $c \
                --batch "${CGC_BATCH:-64}" --iters 10 --out "$OUT/cgc_cost_$c.json" 2>&1 | grep -v -i warp | tail -4; done ;;
+    dualinfer) timeout "${DUALINFER_TIMEOUT:-300}" python3 benchmarks/dual_inference.py --config "${DUALINFER_CONFIG:-gpu_small}" \
+           --batches "${DUALINFER_BATCHES:-1,512}" --out "$OUT/dual_inference.json" 2>&1 | grep -v -i warp | tail -6 ;;
+    variantsteps) timeout "${VSTEPS_TIMEOUT:-300}" python3 benchmarks/variant_steps.py --config "${VSTEPS_CONFIG:-gpu_small}" \
+           --variants "${VSTEPS_VARIANTS:-A,E,F,C}" --out "$OUT/variant_steps.json" 2>&1 | grep -v -i warp | tail -6 ;;
     glcfwd) timeout "${GLCFWD_TIMEOUT:-240}" python3 benchmarks/glc_forward.py --out "$OUT/glc_forward.json" ${GLCFWD_ARGS:-} 2>&1 | grep -v -i warp | tail -6 ;;
     gaze) r=""; [ -d /tmp/gaze/checkpoint ] && r=--resume  # a second call on the same machine continues the first
           timeout "${GAZE_TIMEOUT:-560}" python3 -m cpjax.train.pretrain_gaze --config gpu_small --out /tmp/gaze --data /tmp/gaze_demos \

@@ -74,6 +74,8 @@ def main(argv=None) -> int:
                    "median_ms": round(1e3 * float(np.median(times)), 1), "vs_paper": round(ms / PAPER_MS, 2)}
             res["runs"].append(run)
             print(json.dumps(run), flush=True)
+            with open(a.out, "w") as f:  # after every run: a job killed at its time limit keeps what it measured
+                json.dump(res, f, indent=1)
             break
         del params, x
     with open(a.out, "w") as f:

@@ -42,7 +42,7 @@ def one(task_name: str, config: str) -> dict:
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
     tok, mask = text.tokenize([task.instruction(0)] * e, cfg.net.text_len, cfg.net.text_vocab, vocabulary())
     t2 = time.perf_counter()
-    traced = ev.eval_fn(world, task, cfg).trace(params, keys, var, jnp.asarray(tok), jnp.asarray(mask))
+    traced = ev.eval_fn(world, task, cfg).trace(params, None, keys, var, jnp.asarray(tok), jnp.asarray(mask))
     t3 = time.perf_counter()
     traced.lower()
     t4 = time.perf_counter()
