@@ -80,17 +80,47 @@ class EvalConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DynamicConfig:
+    """The dynamic-view stream of variants C-F (docs/policy.md#the-dynamic-view-stream). Its
+    network and camera are a gaze pretraining's (`cpjax.train.gaze_presets.of_policy`): the
+    preset `gaze` (empty: the policy preset's own name) with the overrides `gaze_set`, so a
+    policy and the GLC it freezes always agree on GLC's sizes and the egocentric camera."""
+
+    gaze: str = ""  # a preset of python -m cpjax.train.pretrain_gaze; "": this config's name
+    gaze_set: str = ""  # ';'-separated field=value overrides of it, e.g. "gaze.steps=50;episodes=4"
+    top_k: int = 64  # (x, y) columns of the orthographic search re-scored with the dynamic view (heatmap.search)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "cpu_tiny"
-    variant: str = "A"  # the paper's ablation: A = RVT-2, static views only; B = A + L_cgc
+    # The paper's ablation (Table 2): A = RVT-2, static views only; B = A + L_cgc; C = both
+    # streams, GLC trained with the policy from scratch; D = both, the pretrained GLC frozen, its
+    # features only; E = both, pretrained and frozen, features and heatmap; F = E + L_cgc.
+    variant: str = "A"
     sim: SimConfig = SimConfig()
     net: NetConfig = NetConfig()
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
+    dynamic: DynamicConfig = DynamicConfig()
 
 
-VARIANTS = ("A", "B")  # C-F arrive with the dynamic-view stream
-CGC_VARIANTS = ("B",)  # those trained with L_cgc (F too, once it exists)
+VARIANTS = ("A", "B", "C", "D", "E", "F")
+CGC_VARIANTS = ("B", "F")  # trained with L_cgc
+DUAL_VARIANTS = ("C", "D", "E", "F")  # with the dynamic-view stream (a fourth view)
+PRETRAINED_VARIANTS = ("D", "E", "F")  # its GLC pretrained, then frozen (C trains one from scratch with the policy)
+HEATMAP_VARIANTS = ("C", "E", "F")  # the dynamic view's heatmap H_4 in the translation search and the heads
+
+
+def is_dual(cfg: "Config") -> bool:
+    return cfg.variant in DUAL_VARIANTS
+
+
+def demo_sim(cfg: "Config") -> SimConfig:
+    """The simulator config the demos of `cfg` are made with: cfg.sim, with every camera
+    recorded along motions (sim.record_all) for a variant with the dynamic-view stream, whose
+    training clips are those frames."""
+    return dataclasses.replace(cfg.sim, record_all=True) if is_dual(cfg) else cfg.sim
 
 
 def cgc_stages(cfg: "Config") -> tuple[bool, bool]:
@@ -246,8 +276,9 @@ RANGES = {
     "eval.seeds": SEEDS,
     "eval.max_steps": COUNT,
     "eval.seed": SEED,
+    "dynamic.top_k": COUNT,
 }
-TEXT_FIELDS = ("train.tasks",)  # free text here; pipeline.config_of_args checks the task names
+TEXT_FIELDS = ("train.tasks", "dynamic.gaze", "dynamic.gaze_set")  # free text here; pipeline.config_of_args checks them
 
 _INT = re.compile(r"[+-]?[0-9]+")
 _FLOAT = re.compile(r"[+-]?(([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|inf|infinity|nan)", re.IGNORECASE)
@@ -339,6 +370,9 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"malformed value for 'net.image_size': {cfg.net.image_size} is not a multiple of net.patch={cfg.net.patch}")
     if cfg.net.width % cfg.net.heads:
         raise ConfigError(f"malformed value for 'net.width': {cfg.net.width} is not a multiple of net.heads={cfg.net.heads}")
+    if is_dual(cfg) and cfg.sim.control.record_every <= 0:
+        raise ConfigError(f"variant {cfg.variant} reads the dynamic view along motions: it needs "
+                          f"sim.control.record_every > 0, got {cfg.sim.control.record_every}")
     if cfg.train.warmup > cfg.train.steps:
         raise ConfigError(f"malformed value for 'train.warmup': {cfg.train.warmup} exceeds train.steps={cfg.train.steps}")
     check_sim(cfg.sim)

@@ -113,3 +113,6 @@ class Sample(NamedTuple):
     tokens: jax.Array  # int32 [N, L]
     token_mask: jax.Array  # bool [N, L]
     task: jax.Array  # int32 [N], index into the config's task list
+    # Dual-stream variants: each sample's dynamic clip, int32 [N, T] rows of the frame table
+    # (`cpjax.train.data.load_clip_frames`), oldest first, the last the observation's instant.
+    clip: jax.Array | None = None

@@ -100,8 +100,8 @@ def test_every_field_has_a_rule():
     ("net.image_size=50", "50 is not a multiple of net.patch=8"),
     ("net.width=66", "66 is not a multiple of net.heads=4"),
     ("sim.control.record_every=7", "'sim.control.record_every': 7 must divide arm_steps=100"),
-    ("variant=C", "unknown variant 'C'; implemented variants: A, B"),
-    ("train.cgc_stage2=true", "'train.cgc_stage2' is on but variant A trains no L_cgc (variants with it: B)"),
+    ("variant=G", "unknown variant 'G'; implemented variants: A, B, C, D, E, F"),
+    ("train.cgc_stage2=true", "'train.cgc_stage2' is on but variant A trains no L_cgc (variants with it: B, F)"),
     ("train.cgc_tau=0", "'train.cgc_tau': 0.0 (must be > 0.0)"),
     ("net.attention=fast", "'net.attention': 'fast' (one of"),
     ("train.lr", "malformed override 'train.lr': expected section.field=value"),
@@ -109,6 +109,22 @@ def test_every_field_has_a_rule():
 def test_refused_in_one_line(override, needle):
     msg = _refused(cfgmod.apply_overrides, cfgmod.preset("cpu_tiny"), [override])
     assert needle in msg and len(msg) < 300, msg
+
+
+def test_dual_variants_need_recording_and_a_gaze_preset_that_fits():
+    """The dynamic-view stream reads frames recorded along motions, and its GLC and camera come
+    from a gaze pretraining config: a bad one is refused in one line when the pipeline checks
+    its config, before any work."""
+    msg = _refused(cfgmod.apply_overrides, cfgmod.preset("cpu_tiny"), ["variant=E", "sim.control.record_every=0"])
+    assert "needs sim.control.record_every > 0" in msg
+    from cpjax.train.pipeline import config_of_args
+
+    for sets, needle in ((["dynamic.gaze=huge"], "unknown config preset 'huge'"),
+                         (["dynamic.gaze_set=ego.zoom=2"], "ego.zoom=2.0 differs from net.zoom=4.0"),
+                         (["dynamic.gaze_set=ego.size=30"], "not a multiple of GLC's token grid"),
+                         (["dynamic.gaze_set=gaze.nope=1"], "unknown config field 'gaze.nope'")):
+        msg = _refused(config_of_args, "cpu_tiny", ["variant=F"] + sets)
+        assert needle in msg and "\n" not in msg, msg
 
 
 @pytest.mark.parametrize("override", [

@@ -237,7 +237,7 @@ class GLCParams(NamedTuple):
 
 
 class GLCOut(NamedTuple):
-    saliency: jax.Array  # [B, T_out, H_out, W_out] float32 logits (cfg.saliency_shape)
+    saliency: jax.Array | None  # [B, T_out, H_out, W_out] float32 logits (cfg.saliency_shape); None undecoded
     f_sa: jax.Array  # [B, N, D] the last encoder block's local tokens (N = cfg.tokens), cfg.dtype
     f_glc: jax.Array  # [B, N, D] the GLC module's local tokens, cfg.dtype
     encoded: jax.Array  # [B, N, 2 D] layer_norm([f_sa, f_glc]): what the decoder reads, cfg.dtype
@@ -655,14 +655,15 @@ def _global_token(p: GlobalEmbed, x: jax.Array) -> jax.Array:
     return layers.linear(p.linear, x.reshape(x.shape[0], -1))[:, None]
 
 
-def glc(p: GLCParams, clip: jax.Array, cfg: GLCConfig, *, key: jax.Array | None = None) -> GLCOut:
+def glc(p: GLCParams, clip: jax.Array, cfg: GLCConfig, *, key: jax.Array | None = None, decode: bool = True) -> GLCOut:
     """GLC on clip [B, T, H, W, C] (T = cfg.frames, H = W = cfg.image_size, C = in_channels),
     any float scale (normalise as the data pipeline does). key: stochastic depth for training
     (None: deterministic). Returns saliency logits [B, T_out, H_out, W_out] (cfg.saliency_shape:
     [B, 8, 64, 64] at the paper's size, softmax over each frame's pixels; see
     SALIENCY_TEMPERATURE), f_sa and f_glc [B, N, D] on cfg.token_grid (N = 256, D = 768 at the
     paper's size, (t, h, w) raster order) and their layer-normed concatenation [B, N, 2 D].
-    Computes in cfg.dtype."""
+    Computes in cfg.dtype. decode False skips the decoder: saliency is then None (a reader of
+    the encoder's features alone, the policy's variant D)."""
     want = (cfg.frames, cfg.image_size, cfg.image_size, cfg.in_channels)
     if clip.ndim != 5 or tuple(clip.shape[1:]) != want:
         raise ValueError(f"clip must be [B, {', '.join(map(str, want))}], got {clip.shape}")
@@ -705,6 +706,8 @@ def glc(p: GLCParams, clip: jax.Array, cfg: GLCConfig, *, key: jax.Array | None 
         f_glc = run(p.glc, f_sa, glc_spec(cfg), mask=mask, key=k_glc, rate=cfg.glc_drop_path)
         x = layers.layer_norm(p.norm, jnp.concatenate([f_sa, f_glc], axis=-1), _BLOCK_EPS)  # [B, 1 + N, 2 D]
     encoded = x
+    if not decode:
+        return GLCOut(None, f_sa[:, N_GLOBAL:], f_glc[:, N_GLOBAL:], encoded[:, N_GLOBAL:])
 
     with jax.named_scope("decoder"):
         plan = decoder_plan(cfg)

@@ -29,11 +29,13 @@ class HeadParams(NamedTuple):
     collision: layers.Linear  # H -> 2
 
 
-def init_heads(key: jax.Array, cfg: NetConfig, n_views: int = 3) -> HeadParams:
+def init_heads(key: jax.Array, cfg: NetConfig, n_views: int = 3, extra: int = 0) -> HeadParams:
+    """The heads over n_views static views' pooled features (3 C each) and `extra` more input
+    features (the dynamic view's, `cpjax.nets.dynamic.pool`)."""
     ks = jax.random.split(key, 7)
     h, r = cfg.head_hidden, cfg.rot_bins
     return HeadParams(
-        trunk1=layers.init_linear(ks[0], 3 * n_views * cfg.im_channels, h),
+        trunk1=layers.init_linear(ks[0], 3 * n_views * cfg.im_channels + extra, h),
         trunk2=layers.init_linear(ks[1], h, h),
         rot_x=layers.init_linear(ks[2], h, r),
         rot_y=layers.init_linear(ks[3], h + r, r),
@@ -81,7 +83,7 @@ class HeadOut(NamedTuple):
 
 
 def heads(p: HeadParams, pooled: jax.Array, cfg: NetConfig, rot_bins: jax.Array | None = None) -> HeadOut:
-    """pooled [B, 3 V C]; rot_bins [B, 3] int for teacher forcing (None: each axis conditions
+    """pooled [B, 3 V C (+ the dynamic view's)]; rot_bins [B, 3] int for teacher forcing (None: each axis conditions
     on the previous axes' argmax, for inference)."""
     p = layers.cast(p, pooled.dtype)
     h = jax.nn.gelu(layers.linear(p.trunk1, pooled))

@@ -1,7 +1,7 @@
 """Optimizers written here in optax's shape (no Optax): LAMB with 32-bit or 8-bit block-wise
 moments, a warm-up + cosine schedule, and global-norm clipping."""
 
-from cpjax.optim.base import Optimizer, apply_updates, chain, global_norm, tree_bytes
+from cpjax.optim.base import Optimizer, all_finite, apply_updates, chain, global_norm, tree_bytes
 from cpjax.optim.lamb import LambState, is_quantized, lamb, lamb_8bit
 from cpjax.optim.quant import (
     SIGNED_CODE,
@@ -23,6 +23,7 @@ __all__ = [
     "LambState",
     "Optimizer",
     "Quantized",
+    "all_finite",
     "apply_updates",
     "chain",
     "clip_by_global_norm",

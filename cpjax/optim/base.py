@@ -60,3 +60,12 @@ def global_norm(tree: PyTree) -> jax.Array:
 def tree_bytes(tree: PyTree) -> int:
     """Total bytes of the array leaves of a tree (static; for memory reports)."""
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
+
+
+def all_finite(tree) -> jax.Array:
+    """bool []: every floating leaf of `tree` is finite. Integer leaves (the step, LAMB's count,
+    8-bit moments' uint8 codes) hold no inf or nan and are skipped; a quantised moment's float32
+    absmax is checked, and carries any inf or nan of the moment it scales. One `jnp.all` over
+    one `isfinite(...).all()` a leaf."""
+    flags = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(flags)) if flags else jnp.bool_(True)

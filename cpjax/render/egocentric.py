@@ -66,6 +66,10 @@ class EgoConfig:
     look: float = 0.0  # degrees: each video's fixed random turn of the camera about its x and y axes (0: none)
     zoom: float = 4.0  # stage 2's cube: RVT-2's zoom about the keyframe target
     radius: int = 1  # the splat's radius in pixels (zbuffer.splat, "plus" kernel)
+    # Every stride-th row and column of the cameras' pixels make the cloud drawn (1: all of
+    # them). 4 cameras of 128 px give 65,536 points, 16 a pixel of a 64 px view; stride 2 keeps
+    # 4 a pixel and draws 4x faster (the cpu_tiny preset's: docs/gaze.md).
+    stride: int = 1
 
     def __post_init__(self):
         check_ego_config(self)
@@ -84,7 +88,8 @@ def check_ego_config(cfg: EgoConfig) -> None:
                f"lag_substeps must be >= 0 (0: no lag), got {cfg.lag_substeps}"),
               (math.isfinite(cfg.look) and 0.0 <= cfg.look <= 45.0, f"look must be in 0..45 degrees, got {cfg.look}"),
               (math.isfinite(cfg.zoom) and cfg.zoom >= 1.0, f"zoom must be >= 1, got {cfg.zoom}"),
-              (0 <= cfg.radius <= 4, f"radius must be in 0..4 pixels, got {cfg.radius}"))
+              (0 <= cfg.radius <= 4, f"radius must be in 0..4 pixels, got {cfg.radius}"),
+              (1 <= cfg.stride <= 8, f"stride must be in 1..8 camera pixels, got {cfg.stride}"))
     for ok, msg in checks:
         if not ok:
             raise ValueError(f"egocentric config: {msg}")
@@ -115,21 +120,29 @@ def video_key(episode: jax.Array) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(LOOK_SEED), episode)
 
 
-def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig, key: jax.Array | None = None) -> jax.Array:
+def follow_target(wrist_cam2world: jax.Array, cfg: EgoConfig) -> jax.Array:
+    """Where the virtual camera heads: the wrist camera's position pulled back along its optical
+    axis (+z), world metres [..., 3] of cam2world [..., 4, 4]."""
+    return wrist_cam2world[..., :3, 3] - cfg.pullback * wrist_cam2world[..., :3, 2]
+
+
+def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig, key: jax.Array | None = None,
+                  start: jax.Array | None = None) -> jax.Array:
     """The dynamic virtual camera's poses along a video: wrist cam2world [T, 4, 4] (OpenCV, world
     metres, in time order) -> [T, 4, 4]: the wrist's rotation (turned by the video's
     `look_offset` drawn from `key`, needed when cfg.look > 0), the position pulled back along
-    the wrist's optical axis and followed with a first-order lag starting at the first frame's
-    (module docstring)."""
+    the wrist's optical axis and followed with a first-order lag (module docstring) from
+    `start` [3] (world metres: where the camera was before the first frame; None: the first
+    frame's target). A video continued later starts from its last pose's position."""
     rot = wrist_cam2world[:, :3, :3]
-    target = wrist_cam2world[:, :3, 3] - cfg.pullback * rot[:, :, 2]  # back along the optical axis (+z)
+    target = follow_target(wrist_cam2world, cfg)
     gain = jnp.float32(cfg.follow_gain(record_every))
 
     def follow(pos, tgt):
         pos = pos + gain * (tgt - pos)
         return pos, pos
 
-    _, pos = jax.lax.scan(follow, target[0], target)
+    _, pos = jax.lax.scan(follow, target[0] if start is None else jnp.asarray(start, jnp.float32), target)
     out = wrist_cam2world.at[:, :3, 3].set(pos)
     if cfg.look > 0:
         if key is None:
@@ -138,7 +151,7 @@ def virtual_poses(wrist_cam2world: jax.Array, record_every: int, cfg: EgoConfig,
     return out
 
 
-def _camera(rot_w: jax.Array, origin: jax.Array, cfg: EgoConfig) -> camlib.VirtualCamera:
+def virtual_camera(rot_w: jax.Array, origin: jax.Array, cfg: EgoConfig) -> camlib.VirtualCamera:
     """The perspective camera with world rotation rot_w (cam2world's [3, 3]) at `origin` in a
     cube frame (rotations are shared by the world and the cube, which only scale and shift)."""
     f = 0.5 * cfg.size / math.tan(math.radians(cfg.fov) / 2.0)
@@ -160,6 +173,20 @@ def _draw(cam: camlib.VirtualCamera, cloud: cl.Cloud, radius: int) -> tuple[jax.
     return rgb, img[..., 6]
 
 
+def subsample_cameras(rgb, depth, intrinsics, stride: int):
+    """Every stride-th row and column of the cameras' pixels (EgoConfig.stride) as cameras of
+    their own: rgb [..., H, W, 3] and depth [..., H, W] sliced, intrinsics [..., 3, 3] with
+    the focal lengths / stride and the centre moved so that each kept pixel keeps its ray
+    (its centre, at stride i + 0.5 of the full image, is at i + 0.5 of the subsampled one:
+    c' = (c + (stride - 1) / 2) / stride). Identity for stride 1."""
+    if stride == 1:
+        return rgb, depth, intrinsics
+    s = np.float32(stride)
+    k = jnp.asarray(intrinsics, jnp.float32)
+    k = k.at[..., :2, :2].divide(s).at[..., :2, 2].set((k[..., :2, 2] + 0.5 * (s - 1.0)) / s)
+    return rgb[..., ::stride, ::stride, :], depth[..., ::stride, ::stride], k
+
+
 def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
                ee_pos: jax.Array, target: jax.Array, cfg: EgoConfig) -> EgoFrame:
     """Both stages' frames of one recorded instant: an EgoFrame whose fields have a leading
@@ -170,10 +197,10 @@ def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2worl
     ee_pos [3]: the tool centre point, world metres. target [3]: the keyframe this motion
     heads to, world metres (stage 2's zoom centre).
     """
-    cloud = cl.to_cube(cl.fuse(rgb, depth, intrinsics, cam2world))
+    cloud = cl.to_cube(cl.fuse(*subsample_cameras(rgb, depth, intrinsics, cfg.stride), cam2world))
     rot_w, origin = virtual_c2w[:3, :3], cl.normalise(virtual_c2w[:3, 3])
     ee = cl.normalise(ee_pos)
-    cam1 = _camera(rot_w, origin, cfg)
+    cam1 = virtual_camera(rot_w, origin, cfg)
     rgb1, depth1 = _draw(cam1, cloud, cfg.radius)
     uv1, vis1 = _label(cam1, ee)
     # Stage 2: scale the cloud and the camera about the target; keep the zoomed box.
@@ -181,7 +208,7 @@ def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2worl
     s = jnp.float32(cfg.zoom)
     pts = s * (cloud.xyz - c)
     inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
-    cam2 = _camera(rot_w, s * (origin - c), cfg)
+    cam2 = virtual_camera(rot_w, s * (origin - c), cfg)
     rgb2, depth2 = _draw(cam2, cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside), cfg.radius)
     ee2 = s * (ee - c)
     uv2, vis2 = _label(cam2, ee2)
@@ -210,5 +237,74 @@ def wrist_frame(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2wor
     return EgoFrame(jnp.round(jnp.clip(colour, 0, 255)).astype(jnp.uint8), d, uv, vis)
 
 
-__all__ = ["LOOK_SEED", "WRIST", "EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "look_offset", "video_key",
-           "virtual_poses", "wrist_frame"]
+class DynamicClip(NamedTuple):
+    """One stage's dynamic view along a clip, as the policy's GLC reads it."""
+
+    frames: jax.Array  # float32 [T, G, G, 4]: RGB in [0, 1], depth in the stage's cube units (-1: nothing hit)
+    camera: camlib.VirtualCamera  # the last frame's camera in the CUBE frame (module docstring: both stages')
+
+
+def to_glc_input(rgb: jax.Array, depth: jax.Array, size: int) -> jax.Array:
+    """A rendered frame (uint8 rgb [S, S, 3], depth [S, S]) as GLC's input [size, size, 4], the
+    format of the pretraining clips (`cpjax.train.videos.load_clips` and `resize_clips`): RGB
+    / 255, depth as rendered; resized to `size` as they are (colour bilinear with antialiasing,
+    depth nearest, so no depth is averaged with the background)."""
+    s = depth.shape[0]
+    colour = rgb.astype(jnp.float32) / 255.0
+    if size != s:
+        colour = jax.image.resize(colour, (size, size, 3), "linear", antialias=True)
+        idx = np.clip(((np.arange(size) + 0.5) * s / size).astype(np.int64), 0, s - 1)
+        depth = depth[idx][:, idx]
+    return jnp.concatenate([colour, depth[..., None]], -1)
+
+
+def policy_clips(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
+                 transform: jax.Array, centres: tuple, cfg: EgoConfig, size: int) -> tuple[DynamicClip, ...]:
+    """The policy stages' dynamic views of T recorded instants (the clip before a keyframe),
+    one a `centres` entry, from one cloud an instant.
+
+    rgb uint8 [T, 4, H, W, 3], depth [T, 4, H, W] metres, intrinsics [T, 4, 3, 3], cam2world
+    [T, 4, 4, 4]: the four cameras at each instant, already `subsample_cameras`' (cfg.stride:
+    the clips' frame table and the evaluation's ring hold them so); virtual_c2w [T, 4, 4]: the
+    virtual camera's poses (`virtual_poses`), world metres. transform [4, 4]: the sample's
+    augmentation (`render.augment`; identity at inference), applied to every frame's cloud and
+    to the camera, so the view moves with the scene. centres: each None for stage 1 (the whole
+    cube) or stage 2's zoom centre [3] in cube units (`ego_frames`' zoomed cube). size: GLC's
+    input side. Frames are drawn as the pretraining videos' (`ego_frames`), after cropping the
+    moved cloud to the scene bounds as the static views do."""
+    rot_t, shift = transform[:3, :3], transform[:3, 3]
+
+    def pose(vc2w):  # the moved camera's world rotation and its origin in the cube frame
+        return rot_t @ vc2w[:3, :3], cl.normalise(rot_t @ vc2w[:3, 3] + shift)
+
+    def frame(rgb, depth, k, c2w, vc2w):
+        world = cl.fuse(rgb, depth, k, c2w, bounds=None)
+        moved = cl.Cloud(world.xyz @ rot_t.T + shift, world.rgb, world.valid)
+        cloud = cl.to_cube(cl.crop(moved))
+        rot_w, origin = pose(vc2w)
+        out = []
+        for centre in centres:
+            if centre is None:
+                img, dep = _draw(virtual_camera(rot_w, origin, cfg), cloud, cfg.radius)
+            else:
+                z = jnp.float32(cfg.zoom)
+                pts = z * (cloud.xyz - centre)
+                inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
+                zoomed = cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside)
+                img, dep = _draw(virtual_camera(rot_w, z * (origin - centre), cfg), zoomed, cfg.radius)
+            out.append(to_glc_input(img, dep, size))
+        return tuple(out)
+
+    frames = jax.lax.map(lambda a: frame(*a), (rgb, depth, intrinsics, cam2world, virtual_c2w))
+    cam = virtual_camera(*pose(virtual_c2w[-1]), cfg)
+    return tuple(DynamicClip(f, cam) for f in frames)
+
+
+def policy_clip(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
+                transform: jax.Array, centre: jax.Array | None, cfg: EgoConfig, size: int) -> DynamicClip:
+    """One stage's `policy_clips` (centre None: stage 1)."""
+    return policy_clips(rgb, depth, intrinsics, cam2world, virtual_c2w, transform, (centre,), cfg, size)[0]
+
+
+__all__ = ["LOOK_SEED", "WRIST", "DynamicClip", "EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "follow_target",
+           "look_offset", "policy_clip", "policy_clips", "subsample_cameras", "to_glc_input", "video_key", "virtual_camera", "virtual_poses", "wrist_frame"]

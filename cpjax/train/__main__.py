@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override, e.g. train.steps=50")
     p.add_argument("--out", default=None, help="run directory (default runs/<config>)")
     p.add_argument("--data", default=None, help="demo dataset directory (generated there if absent)")
+    p.add_argument("--cache", default="data", help="where generated demos, videos and pretrained GLCs are kept (default data)")
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     p.add_argument("--no-eval", action="store_true", help="skip the evaluation sweep")
     p.add_argument("--video", type=int, default=0, help="write this many evaluation rollouts a task as mp4")

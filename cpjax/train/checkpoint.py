@@ -51,7 +51,13 @@ ADDED_FIELDS = {"train.fold_yaw": False, "net.hand_pose": False,
                 # of them, so the defaults of the time they were added stand in.
                 "train.cgc_weight": 1.0, "train.cgc_tau": 0.01, "train.cgc_zeta": 0.1, "train.cgc_keypoints": 300,
                 "train.cgc_nms_radius": 4, "train.cgc_stage2": False, "train.cgc_noisy": False,
-                "sim.record_all": False}
+                "sim.record_all": False,
+                # The dynamic-view stream's section, added with variants C-F: an older policy
+                # checkpoint is variant A or B, which reads none of it (ADDED_SECTIONS).
+                "dynamic.gaze": "", "dynamic.gaze_set": "", "dynamic.top_k": 64}
+# Sections added after checkpoints were first written, and the section a checkpoint that
+# should have them does have: a policy's (with net.) gets dynamic., a gaze pretraining's not.
+ADDED_SECTIONS = {"dynamic": "net"}
 
 # Tests set this to a function called with each step's name ("state", "meta", "rename",
 # "clean") once that step is on disk, e.g. to kill the writer there.
@@ -243,6 +249,7 @@ def read_meta(path: str | os.PathLike) -> dict:
     # of another config (the gaze pretraining's) gets none of the policy's.
     config = {k: _json_value(v) for k, v in meta["config"].items()}
     sections = {k.split(".")[0] for k in config if "." in k}
+    sections |= {new for new, has in ADDED_SECTIONS.items() if has in sections}
     meta["config"] = {**{k: v for k, v in ADDED_FIELDS.items() if k.split(".")[0] in sections}, **config}
     return meta
 

@@ -25,9 +25,12 @@ import numpy as np
 
 from cpjax.errors import BadInput
 from cpjax.nets import text
+from cpjax.nets.dynamic import ClipFrames
+from cpjax.render import egocentric as eg
 from cpjax.schema import Observation, Sample
 from cpjax.sim import dataset, generate
 from cpjax.sim.tasks import get_task, vocabulary
+from cpjax.train.gaze_presets import dynamic_spec
 
 SAMPLE_FIELDS = Observation._fields + ("action",)  # the dataset fields a sample is built from
 # ... and a motion sample (`load_motion_samples`, demos recorded with sim.record_all)
@@ -208,6 +211,91 @@ def _load(root, tasks, text_len, text_vocab, vocab, successful_only, episodes, v
         n += len(ep)
     samples = jax.tree.map(lambda *f: np.concatenate(f), *parts)
     return samples, TaskIndex(np.asarray(starts, np.int32), np.asarray(counts, np.int32))
+
+
+CLIP_FIELDS = ("rgb", "depth", "intrinsics", "cam2world", "motion_rgb", "motion_depth", "motion_intrinsics",
+               "motion_cam2world", "n_keyframes", "success", "episode")
+
+
+@functools.partial(jax.jit, static_argnames=("record_every", "ego"))
+def _virtual(wrist_c2w, episode, record_every: int, ego):
+    return eg.virtual_poses(wrist_c2w, record_every, ego, eg.video_key(episode))
+
+
+def load_clip_frames(root: str | os.PathLike, tasks: tuple[str, ...], length: int, ego, record_every: int,
+                     successful_only: bool = True, episodes: tuple[int, int] | None = None,
+                     verify: bool = True) -> tuple[ClipFrames, np.ndarray]:
+    """The dynamic clips of `load_samples`' samples (same arguments, same order), for the
+    dual-stream variants: (a frame table, ClipFrames with a leading [F]; each sample's clip,
+    int [N, length] rows of it).
+
+    A demo's frames run as the policy saw them: the first keyframe's observation, then every
+    frame recorded along motions 0, 1, ... (demos made with sim.record_all), so the instant
+    before keyframe k is the last frame of motion k - 1. The clip of the observation before
+    keyframe k is the `length` frames up to that instant, oldest first, the first observation
+    repeated where there are fewer (keyframe 0's clip is its observation `length` times): what
+    the evaluation's ring buffer holds at the same point. The virtual camera's poses follow
+    the wrist along that whole sequence (`render.egocentric.virtual_poses`, starting at the
+    first observation, turned by the demo's look offset `video_key(episode)`), with `ego` the
+    pretraining videos' camera; the table holds the cameras' pixels at ego.stride
+    (`render.egocentric.subsample_cameras`), what the dynamic view draws. Raises DataError as `load_samples` does, and when the demos
+    hold no motion frames."""
+    if episodes is not None and not 0 <= episodes[0] < episodes[1]:
+        raise DataError(f"{root}: demos {episodes[0]}..{episodes[1] - 1} is not a range of demos")
+    tables, clips, base = [], [], 0
+    for name in tasks:
+        try:
+            listed = dataset.load_manifest(root)["tasks"].get(name, {}).get("fields", {})
+            if listed and "motion_rgb" not in listed:
+                raise DataError(f"{root}: the demos of {name!r} hold no motion frames (no 'motion_rgb'): the "
+                                "dynamic-view stream's clips need demos made with sim.record_all=true")
+            d = dataset.load_task(root, name, verify=verify, fields=CLIP_FIELDS)
+        except dataset.DatasetError as e:
+            raise DataError(str(e)) from None
+        except (OSError, ValueError, KeyError) as e:
+            raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
+        if episodes is not None:
+            d = {k: v[episodes[0]:episodes[1]] for k, v in d.items()}
+        t = d["motion_rgb"].shape[2]
+        for e in range(len(d["success"])):
+            n = int(d["n_keyframes"][e])
+            if (successful_only and not d["success"][e]) or n == 0:
+                continue
+            # The first observation, then motions 0 .. n - 2 (the last motion's frames end the
+            # demo: no observation reads them).
+            m = max(n - 1, 0)
+            f = {k: np.concatenate([d[k][e, :1], d["motion_" + k][e, :m].reshape(-1, *d[k].shape[2:])])
+                 for k in ("rgb", "depth", "intrinsics", "cam2world")}
+            virtual = np.asarray(_virtual(f["cam2world"][:, eg.WRIST].astype(np.float32), np.int32(d["episode"][e]),
+                                          record_every, ego))
+            rgb, depth, k = eg.subsample_cameras(f["rgb"], f["depth"].astype(np.float32), f["intrinsics"], ego.stride)
+            tables.append(ClipFrames(np.ascontiguousarray(rgb), np.ascontiguousarray(depth), np.asarray(k, np.float32),
+                                     f["cam2world"].astype(np.float32), virtual))
+            last = np.arange(n) * t  # each keyframe's instant in the demo's frames
+            clips.append(base + np.maximum(last[:, None] - np.arange(length - 1, -1, -1)[None], 0))
+            base += len(virtual)
+    if not tables:
+        raise DataError(f"{root}: no successful demo of {', '.join(tasks)} to take clips from")
+    table = jax.tree.map(lambda *a: np.concatenate(a), *tables)
+    return table, np.concatenate(clips).astype(np.int32)
+
+
+def load_training(root: str | os.PathLike, cfg, vocab: tuple[str, ...], episodes: tuple[int, int] | None = None,
+                  verify: bool = True) -> tuple[Sample, TaskIndex, ClipFrames | None]:
+    """What a config trains or validates on: `load_samples` of cfg.train's tasks (demos
+    `episodes`) and, for a dual-stream variant, their clips' frame table (`load_clip_frames`,
+    each sample's rows in Sample.clip; None for the others)."""
+    tasks = cfg.train.task_list
+    samples, index = load_samples(root, tasks, cfg.net.text_len, cfg.net.text_vocab, vocab, episodes=episodes,
+                                  verify=verify)
+    spec = dynamic_spec(cfg)
+    if spec is None:
+        return samples, index, None
+    frames, clip = load_clip_frames(root, tasks, spec.glc.frames, spec.ego, cfg.sim.control.record_every,
+                                    episodes=episodes, verify=False)  # load_samples has just verified the shards
+    if len(clip) != len(samples.action):  # the two walk the same demos in the same order
+        raise DataError(f"{root}: {len(clip)} clips for {len(samples.action)} samples")
+    return samples._replace(clip=clip), index, frames
 
 
 def draw(key: jax.Array, index: TaskIndex, batch: int) -> jax.Array:

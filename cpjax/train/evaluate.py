@@ -6,12 +6,17 @@ executor -> success check, for at most `max_steps` keyframe steps. An episode en
 task succeeds or an action fails (unreachable pose); the loop ends when every episode has.
 Episode i of seed s of task t gets key fold_in(PRNGKey(eval.seed + 1000 s + t), i).
 
+Variants with the dynamic-view stream record every camera along each executed motion and keep
+the last T instants in a ring buffer in the rollout state (`cpjax.train.ring`), from which the
+policy renders both stages' dynamic views at every keyframe; the sweep stays one program a task.
+
     python -m cpjax.train.evaluate --ckpt DIR [--tasks T1,T2] [--episodes 25] [--seeds 3] [--video N]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -27,6 +32,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from cpjax import cli, io
 from cpjax import config as cfgmod
+from cpjax.errors import BadInput
 from cpjax._compile import compile_missing, live_programs, program_groups
 from cpjax.nets import policy, text
 from cpjax.schema import CAMERA_NAMES
@@ -35,6 +41,8 @@ from cpjax.sim.generate import episode_keys
 from cpjax.sim.tasks import get_task, get_tasks, vocabulary
 from cpjax.train import checkpoint
 from cpjax.train import inputs as inputlib
+from cpjax.train import ring as ringlib
+from cpjax.train.gaze_presets import dynamic_spec
 from cpjax.train.loop import CKPT_NAME
 from cpjax.train.state import init_state
 from cpjax.train.distributed import global_array, local_value, make_mesh
@@ -49,45 +57,60 @@ class EvalOut(NamedTuple):
 
 @functools.lru_cache(maxsize=None)
 def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, mesh=None):
-    """Jitted (params, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut.
+    """Jitted (params, glc, keys [E, 2], variations [E], tokens [E, L], mask [E, L]) -> EvalOut;
+    glc: the frozen GLC of variants D-F (None otherwise).
 
     full_length: simulate all max_steps even when every episode has ended (ended episodes
     still only hold their state): the sweep's worst-case time, for benchmarks.
     mesh: a 1-D device mesh ("data"); the E environments are split over its devices (E a
     multiple of its size), each device stepping its own slice; parameters are replicated."""
+    spec = dynamic_spec(cfg)
     rc = cfg.sim.without_recording()
+    if spec is not None:  # every camera along each motion, into the clip ring
+        rc = dataclasses.replace(cfg.sim, record_all=True, render=True)
+    every = cfg.sim.control.record_every
     max_steps = cfg.eval.max_steps
     front = CAMERA_NAMES.index("front")
     on = rollout.batched
 
-    def run(params, keys, variations, tokens, mask):
+    def run(params, glc, keys, variations, tokens, mask):
         e = keys.shape[0]
         st = on(lambda k, v: rollout.reset(world, task, k, v))(keys, variations)
         s = world.cfg.image_size
         frames = jnp.zeros((max_steps + 1, e, s, s, 3), jnp.uint8) if video else jnp.zeros((), jnp.uint8)
+        ring = None
+        if spec is not None:
+            ob0 = on(lambda x: rollout.observe(world, x, rc))(st)
+            ring = jax.vmap(lambda o, k: ringlib.ring_start(o.rgb, o.depth, o.intrinsics, o.cam2world, k, spec.glc.frames,
+                                                           spec.ego, every))(ob0, keys)
 
         def cond(c):
             i, _, done, *_ = c
             return (i < max_steps) & (full_length | ~jnp.all(done))
 
         def body(c):
-            i, st, done, succ, n, frames = c
+            i, st, done, succ, n, frames, ring = c
             ob = on(lambda x: rollout.observe(world, x, rc))(st)
             if video:
                 frames = frames.at[i].set(ob.rgb[:, front])
-            action = inputlib.infer(params, ob, tokens, mask, cfg).action
-            new, _ = on(lambda x, a: rollout.step(world, task, x, a, rc))(st, action)
+            action = inputlib.infer(params, ob, tokens, mask, cfg, ring, glc).action
+            new, info = on(lambda x, a: rollout.step(world, task, x, a, rc))(st, action)
             ok = on(lambda x: task.success(world, x.d, x.ep))(new)
             keep = lambda a, b: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
             st = jax.tree.map(keep, new, st)
+            if ring is not None:
+                f = info.frames
+                pushed = jax.vmap(lambda r, rgb, dep, k_, c2w, key: ringlib.ring_push(r, rgb, dep, k_, c2w, key, spec.ego, every))(
+                    ring, f.rgb, f.depth, f.intrinsics, f.cam2world, keys)
+                ring = jax.tree.map(keep, pushed, ring)
             n = n + (~done).astype(jnp.int32)
             succ = succ | (ok & ~done)
             done = done | ok | new.failed
-            return i + 1, st, done, succ, n, frames
+            return i + 1, st, done, succ, n, frames, ring
 
         zeros = jnp.zeros(e, bool)
-        c = (jnp.int32(0), st, zeros, zeros, jnp.zeros(e, jnp.int32), frames)
-        i, st, done, succ, n, frames = jax.lax.while_loop(cond, body, c)
+        c = (jnp.int32(0), st, zeros, zeros, jnp.zeros(e, jnp.int32), frames, ring)
+        i, st, done, succ, n, frames, ring = jax.lax.while_loop(cond, body, c)
         if video:
             last = on(lambda x: rollout.observe(world, x, rc))(st)
             frames = frames.at[i].set(last.rgb[:, front])
@@ -95,11 +118,11 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
 
     if mesh is not None and mesh.size > 1:
         env = P("data")
-        run = jax.shard_map(run, mesh=mesh, in_specs=(P(), env, env, env, env),
+        run = jax.shard_map(run, mesh=mesh, in_specs=(P(), P(), env, env, env, env),
                             out_specs=(env, env, env, P(None, "data") if video else P()), check_vma=False)
 
-    def program(params, keys, variations, tokens, mask):
-        succ, n, failed, frames = run(params, keys, variations, tokens, mask)
+    def program(params, glc, keys, variations, tokens, mask):
+        succ, n, failed, frames = run(params, glc, keys, variations, tokens, mask)
         return EvalOut(succ, n, failed, frames if video else None)
 
     return jax.jit(program)
@@ -153,13 +176,18 @@ def _place(x, sharding):
     return global_array(local_value(x), sharding)
 
 
-def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab):
+def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params=None):
     """Each task's sweep: [(program key, arguments, variations)] in task order, and
     {program key: its lowerer} (the key: the jitted program and its argument signature)."""
+    try:  # parameters of another variant: one line, before anything compiles
+        policy.check_dynamic(params, dynamic_spec(cfg), glc_params)
+    except ValueError as e:
+        raise BadInput(f"cannot evaluate these parameters as variant {cfg.variant}: {e}") from None
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     # Without L_cgc's convs, which inference never reads: every variant's sweeps are the same programs.
     params = jax.tree.map(lambda x: _place(x, rep), policy.for_inference(params))
+    glc_params = None if glc_params is None else jax.tree.map(lambda x: _place(x, rep), glc_params)
     e = episodes * seeds
     e_pad = -(-e // mesh.size) * mesh.size  # whole slices per device; the padding repeats episode 0
     inputs, lowerers = [], {}
@@ -171,7 +199,7 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
         instr = [task.instruction(int(v)) for v in variations]
         tok, mask = text.tokenize(instr, cfg.net.text_len, cfg.net.text_vocab, vocab or vocabulary())
         pad = lambda a: np.concatenate([a, np.repeat(a[:1], e_pad - e, axis=0)])  # noqa: E731
-        args = (params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
+        args = (params, glc_params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
         inputs.append((key, args, variations))
         lowerers[key] = functools.partial(key[0].lower, *args)
@@ -179,7 +207,7 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
 
 
 def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0,
-               full_length: bool = False, mesh=None, vocab: tuple[str, ...] = ()) -> int:
+               full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None) -> int:
     """Compile the programs of `evaluate` with the same arguments ahead of it, so that it then
     compiles nothing: the pipeline runs this in a thread while training runs, and the tasks'
     programs (MJX worlds with the policy in the loop, a minute or more each to compile on a GPU
@@ -190,7 +218,7 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
     (`_compile.live_programs`: more than six tasks on the CPU), as `evaluate` then compiles
     and releases them a group at a time.
     """
-    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab)
+    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params)
     if live_programs(len(lowerers)) < len(lowerers):
         return 0
     todo = [k for k in lowerers if k not in _PROGRAMS]
@@ -199,18 +227,19 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
 
 
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
-             full_length: bool = False, mesh=None, vocab: tuple[str, ...] = ()):
+             full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
     first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
     vocab: the policy's instruction vocabulary (a checkpoint's own; empty: this code's,
-    `sim.tasks.vocabulary()`).
+    `sim.tasks.vocabulary()`). glc_params: the frozen GLC of variants D-F (a checkpoint's
+    TrainState.frozen); parameters of another variant than cfg's are refused in one line.
 
     Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
     batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
     every process, see cpjax.train.distributed).
     """
     results, videos = {}, {}
-    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab)
+    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params)
     # Every task's sweep compiles side by side, once a process (or ahead, in `precompile`); on
     # the CPU at most `_compile.live_programs` tasks' programs are held at once (their memory
     # mappings are limited), so there several groups compile one after the other, each
@@ -297,7 +326,7 @@ def _evaluate(args) -> int:
     state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
     t0 = time.time()
     results, videos = evaluate(state.params, cfg, tasks, episodes, seeds, args.video, progress_line,
-                               vocab=checkpoint.read_vocab(ckpt))
+                               vocab=checkpoint.read_vocab(ckpt), glc_params=state.frozen)
     print(write_results(out, results, videos))
     n = episodes * seeds * len(tasks)
     dt = time.time() - t0

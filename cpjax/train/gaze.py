@@ -31,11 +31,11 @@ import jax
 import jax.numpy as jnp
 
 from cpjax import optim
+from cpjax.optim import all_finite
 from cpjax.errors import BadInput
 from cpjax.losses.saliency import saliency_kl
 from cpjax.nets import glc as glclib
 from cpjax.render.heatmap import gaussian_heatmap
-from cpjax.train.step import all_finite
 
 # GLC's Ego4D targets: a cv2 Gaussian kernel of DATA.GAUSSIAN_KERNEL = 19 with sigma=-1, i.e.
 # OpenCV's default sigma 0.3 * ((19 - 1) / 2 - 1) + 0.8 = 3.2 pixels of the 64 x 64 saliency

@@ -20,10 +20,12 @@ import jax
 import jax.numpy as jnp
 
 from cpjax.nets import policy
+from cpjax.nets.dynamic import ClipFrames
 from cpjax.render import cloud as cl
 from cpjax.render.augment import augment, fold_yaw, move_pose
 from cpjax.schema import Action, Observation, action_parts, pack_action, pack_proprio, proprio_parts
 from cpjax.sim.tasks import get_task
+from cpjax.train.gaze_presets import dynamic_spec
 
 
 class Inputs(NamedTuple):
@@ -32,6 +34,7 @@ class Inputs(NamedTuple):
     views: policy.Views  # the cube-frame cloud and stage 1's views [3, S, S, 10]
     proprio: jax.Array  # [PROPRIO_SIZE]; augmented: the hand's pose moved with the scene
     action: jax.Array | None  # [ACTION_SIZE] the label in the (augmented) scene, or None
+    transform: jax.Array  # [4, 4] the augmentation's world-frame rigid transform (identity without one)
 
 
 def yaw_periods(tasks: tuple[str, ...]) -> jax.Array:
@@ -63,6 +66,7 @@ def views(obs: Observation, cfg, key: jax.Array | None = None, *, action: jax.Ar
     net, t = cfg.net, cfg.train
     cloud = cl.fuse(obs.rgb, obs.depth, obs.intrinsics, obs.cam2world, bounds=None)  # world, every hit
     proprio = obs.proprio
+    transform = jnp.eye(4, dtype=jnp.float32)
     if key is not None:
         if action is None:
             raise ValueError("augmented views need the action: the augmentation turns about its translation")
@@ -75,16 +79,19 @@ def views(obs: Observation, cfg, key: jax.Array | None = None, *, action: jax.Ar
         if net.hand_pose:  # the hand moves, and folds, with the scene and the label
             proprio = _moved_hand(proprio, aug.transform, period)
         action = pack_action(Action(aug.translation, quat, a.gripper_open, a.ignore_collision))
+        transform = aug.transform
     cloud = cl.to_cube(cl.crop(cloud))
-    return Inputs(policy.Views(cloud, policy.stage1_views(cloud, net)), proprio, action)
+    return Inputs(policy.Views(cloud, policy.stage1_views(cloud, net)), proprio, action, transform)
 
 
-def infer(params: policy.PolicyParams, obs: Observation, tokens: jax.Array, mask: jax.Array, cfg) -> policy.Inference:
+def infer(params: policy.PolicyParams, obs: Observation, tokens: jax.Array, mask: jax.Array, cfg,
+          frames: ClipFrames | None = None, glc_params=None) -> policy.Inference:
     """The policy's keyposes (and stage 1's points) for a batch of observations (every field
     with a leading [B]; tokens and mask [B, L]): `views` without augmentation, then
-    `policy.infer`. What evaluation sweeps and validation run."""
+    `policy.infer`. What evaluation sweeps and validation run. A dual-stream variant also
+    reads each observation's clip `frames` ([B, T, ...]) and, for D-F, the frozen GLC."""
     inp = jax.vmap(lambda o: views(o, cfg))(obs)
-    return policy.infer(params, inp.views, inp.proprio, tokens, mask, cfg.net)
+    return policy.infer(params, inp.views, inp.proprio, tokens, mask, cfg.net, frames, glc_params, dynamic_spec(cfg))
 
 
 __all__ = ["Inputs", "infer", "views", "yaw_periods"]

@@ -17,6 +17,7 @@ from cpjax.progress import Progress
 from cpjax.sim.tasks import vocabulary
 from cpjax.train import checkpoint, data
 from cpjax.train.distributed import is_writer, local_value, make_mesh, replicate
+from cpjax.train.gaze_presets import dynamic_spec
 from cpjax.train.state import TrainState, init_state
 from cpjax.train.step import make_train_step
 
@@ -77,7 +78,7 @@ def keep_logged_steps(log: Path, last: int) -> None:
         io.write_text(log, "".join(x + "\n" for x in kept))
 
 
-def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True) -> TrainResult:
+def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True, frozen=None) -> TrainResult:
     """Train `cfg` on the first train.episodes demos a task in `data_dir` (those after them
     are held out for validation); checkpoints and metrics.jsonl go to `out_dir`.
 
@@ -86,24 +87,29 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     uninterrupted one bit for bit (a larger train.steps stretches the cosine schedule), and
     metrics.jsonl keeps one line a logged step. Raises data.DataError,
     checkpoint.CheckpointError, TrainError.
+
+    frozen: the pretrained GLC variants D-F freeze (`pretrain_gaze.ensure_pretrained`); a
+    resumed run reads its own from the checkpoint.
     """
     out = Path(out_dir)
     check_start(cfg, out, resume)
-    state = init_state(cfg)
+    spec = dynamic_spec(cfg)
+    if spec is not None and not spec.trainable and frozen is None and not resume:
+        raise ValueError(f"variant {cfg.variant} freezes a pretrained GLC: pass it as frozen")
+    state = init_state(cfg, frozen)
     ckpt = out / CKPT_NAME
     vocab = vocabulary()
     if resume:  # the instruction ids it learnt stay its own
         state = checkpoint.restore(ckpt, state, cfg)
         vocab = checkpoint.read_vocab(ckpt) or vocab
-    samples, index = data.load_samples(data_dir, cfg.train.task_list, cfg.net.text_len, cfg.net.text_vocab, vocab,
-                                       episodes=(0, cfg.train.episodes))
+    samples, index, frames = data.load_training(data_dir, cfg, vocab, episodes=(0, cfg.train.episodes))
     mesh = make_mesh()
     writer = is_writer()  # in a multi-process run, process 0 writes
     if writer:
         out.mkdir(parents=True, exist_ok=True)
         keep_logged_steps(out / METRICS_NAME, int(local_value(state.step)))
     state = replicate(state, mesh)
-    samples, index = replicate(samples, mesh), replicate(index, mesh)
+    samples, index, frames = replicate(samples, mesh), replicate(index, mesh), replicate(frames, mesh)
     step_fn = make_train_step(cfg, mesh, state.params)
 
     start = int(local_value(state.step))
@@ -114,7 +120,7 @@ def train(cfg, data_dir, out_dir, *, resume: bool = False, progress: bool = True
     saved = start if resume else None  # the step the checkpoint on disk holds
     with (open(out / METRICS_NAME, "a") if writer else contextlib.nullcontext()) as log:
         for i in range(start, total):
-            state, metrics = step_fn(state, samples, index)
+            state, metrics = step_fn(state, samples, index, frames)
             if t_first is None:
                 jax.block_until_ready(state.step)
                 t_first = time.time()

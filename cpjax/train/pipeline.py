@@ -2,7 +2,11 @@
 
 1. demos: train.episodes + train.val_episodes expert demonstrations of each of the config's
    tasks, generated into data/demos/<hash of tasks, count, seed, simulator config and code>
-   unless already there;
+   unless already there (variants with the dynamic-view stream record every camera along
+   motions: `config.demo_sim`);
+   variants D-F: the gaze pretraining their GLC comes from (`gaze_presets.of_policy`), run
+   into data/gaze/<hash> unless already there (`pretrain_gaze.ensure_pretrained`: D, E and F
+   share it), with its own demos and videos;
 2. training: train.steps jitted steps on the first train.episodes demos of each task,
    metrics.jsonl and an atomic checkpoint in --out;
 3. validation (train.val_episodes > 0): the policy's keypose error at every keyframe of the
@@ -26,11 +30,11 @@ from jax.experimental import multihost_utils
 from cpjax import config as cfgmod
 from cpjax import cli, io
 from cpjax.errors import EXIT_DIVERGED, BadInput
-from cpjax.nets import policy
 from cpjax.sim.tasks import get_task, vocabulary
-from cpjax.train import data, distributed, loop, validate
+from cpjax.train import data, distributed, gaze_presets, loop, pretrain_gaze, validate
 from cpjax.train.distributed import is_writer
 from cpjax.train.evaluate import evaluate, precompile, progress_line, write_results
+from cpjax.train.state import init_state
 
 
 def config_of_args(name: str, overrides: list[str]) -> cfgmod.Config:
@@ -40,6 +44,8 @@ def config_of_args(name: str, overrides: list[str]) -> cfgmod.Config:
     cfg = cfgmod.apply_overrides(cfgmod.preset(name), overrides)
     if not cfg.train.task_list:
         raise BadInput("no task given: train.tasks needs at least one name")
+    if cfgmod.is_dual(cfg):
+        gaze_presets.of_policy(cfg)  # ConfigError naming a gaze preset or override that does not fit
     cfgmod.check_instructions(cfg, [get_task(t) for t in cfg.train.task_list])
     return cfg
 
@@ -65,8 +71,9 @@ def run(args) -> int:
     out = Path(args.out or f"runs/{cfg.name}")
     t0 = time.time()
     n_demos = cfg.train.episodes + cfg.train.val_episodes  # the held-out ones come last
-    data_dir = Path(args.data) if args.data else Path("data/demos") / data.demo_key(
-        tasks, n_demos, cfg.train.demo_seed, cfg.sim)
+    cache = Path(args.cache)
+    sim = cfgmod.demo_sim(cfg)
+    data_dir = Path(args.data) if args.data else cache / "demos" / data.demo_key(tasks, n_demos, cfg.train.demo_seed, sim)
     # Everything that would stop the run later is refused now, before demos are made: an
     # unwritable --out or --data, a --resume of another config, a checkpoint in the way.
     loop.check_start(cfg, out, args.resume)
@@ -81,31 +88,41 @@ def run(args) -> int:
     # Process 0 first; the others then find its demos (shared disk) or make the same ones.
     for turn in (True, False):
         if is_writer() == turn:
-            data.ensure_demos(data_dir, tasks, n_demos, cfg.train.demo_seed, cfg.sim, demo_progress)
+            data.ensure_demos(data_dir, tasks, n_demos, cfg.train.demo_seed, sim, demo_progress)
         if jax.process_count() > 1:
             multihost_utils.sync_global_devices(f"demos {turn}")
     if counts:
         sys.stderr.write("\n")
     t_demos = time.time() - t0
     expert = data.demo_success(data_dir, tasks)
+    frozen, gaze_dir, t_gaze = None, None, 0.0
+    if cfg.variant in cfgmod.PRETRAINED_VARIANTS:
+        try:  # every process pretrains alike (the same seed and demos) or finds process 0's run
+            frozen, gaze_dir = pretrain_gaze.ensure_pretrained(gaze_presets.of_policy(cfg), cache)
+        except loop.TrainError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_DIVERGED
+        t_gaze = time.time() - t0 - t_demos
     ahead = None if args.no_eval else _precompile_eval(cfg, tasks, args.video)
     try:
-        res = loop.train(cfg, data_dir, out, resume=args.resume)
+        res = loop.train(cfg, data_dir, out, resume=args.resume, frozen=frozen)
     except loop.TrainError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DIVERGED
-    t_train = time.time() - t0 - t_demos
+    t_train = time.time() - t0 - t_demos - t_gaze
     report = {"config": cfg.name, "out": str(out), "data": str(data_dir), "device": jax.devices()[0].device_kind,
               "devices": jax.device_count(), "steps": res.steps, "demo_seconds": round(t_demos, 1),
-              "expert_success": expert, "train_seconds": round(t_train, 1),
+              "expert_success": expert, "variant": cfg.variant, "train_seconds": round(t_train, 1),
               "train_samples_per_second": round(res.samples_per_second, 1), "final_loss": res.last.get("total")}
+    if gaze_dir is not None:
+        report.update(gaze=str(gaze_dir), gaze_seconds=round(t_gaze, 1))
     if cfg.train.val_episodes:
-        report["validation"] = _validate(res.state.params, cfg, data_dir, tasks, out, res.vocab)
+        report["validation"] = _validate(res.state, cfg, data_dir, tasks, out, res.vocab)
     if not args.no_eval:
         t_eval = time.time()
         report["eval_compiled_ahead"] = _joined(ahead)
         results, videos = evaluate(res.state.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, args.video,
-                                   progress_line, vocab=res.vocab)
+                                   progress_line, vocab=res.vocab, glc_params=res.state.frozen)
         if is_writer():
             print(write_results(out, results, videos))
         report["eval_seconds"] = round(time.time() - t_eval, 1)
@@ -121,11 +138,12 @@ def _precompile_eval(cfg, tasks, video):
     """The evaluation's programs compiling in a thread while training runs
     (cpjax.train.evaluate.precompile, from the parameters' shapes): a Future of
     (programs compiled, seconds taken)."""
-    shapes = jax.eval_shape(lambda k: policy.init_policy(k, cfg.net), jax.random.PRNGKey(0))
+    shapes = jax.eval_shape(lambda: init_state(cfg))
 
     def run():
         t0 = time.time()
-        n = precompile(shapes, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, video, vocab=vocabulary())
+        n = precompile(shapes.params, cfg, tasks, cfg.eval.episodes, cfg.eval.seeds, video, vocab=vocabulary(),
+                       glc_params=shapes.frozen)
         return n, time.time() - t0
 
     ex = cf.ThreadPoolExecutor(1, thread_name_prefix="precompile")
@@ -146,14 +164,15 @@ def _joined(ahead):
     return {"programs": n, "seconds": round(seconds, 1)}
 
 
-def _validate(params, cfg, data_dir, tasks, out, vocab):
+def _validate(state, cfg, data_dir, tasks, out, vocab):
     """Held-out keypose error (cpjax.train.validate) on the demos after the training ones:
     validation.json and a table; the report's summary, or None (with a line saying why) when
     the dataset (--data) holds none after them."""
     n = cfg.train.val_episodes
     t0 = time.time()
     try:  # training has just verified these shards' checksums
-        val = validate.validate(params, cfg, data_dir, tasks, cfg.train.episodes, n, vocab, verify=False)
+        val = validate.validate(state.params, cfg, data_dir, tasks, cfg.train.episodes, n, vocab, verify=False,
+                                glc_params=state.frozen)
     except data.DataError as e:
         sys.stderr.write(f"validation skipped: {e}\n")
         return None

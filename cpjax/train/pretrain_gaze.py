@@ -30,10 +30,9 @@ training with exit 3, keeping the last good checkpoint.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
-import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -44,109 +43,26 @@ import numpy as np
 
 import cpjax  # noqa: F401  (CPU XLA flags before JAX starts)
 from cpjax import cli, io
-from cpjax import config as cfgmod
-from cpjax.errors import EXIT_DIVERGED, BadInput
+from cpjax.errors import EXIT_DIVERGED
 from cpjax.nets import glc as glclib
 from cpjax.progress import Progress
-from cpjax.render import egocentric as eg
-from cpjax.sim.config import SimConfig
-from cpjax.sim.tasks import get_task
 from cpjax.train import checkpoint, data, gaze, loop
 from cpjax.train import videos as vid
+from cpjax.train.gaze_presets import (  # noqa: F401  (re-exported: the command's presets and checks)
+    LOOK,
+    PRESETS,
+    RANGES,
+    RESUMABLE,
+    PretrainConfig,
+    config_of_args,
+    pretrain_key,
+    videos_key,
+)
 
 CKPT_NAME = loop.CKPT_NAME  # the same layout as a policy run
 METRICS_NAME = loop.METRICS_NAME
 REPORT_NAME = "report.json"
 THRESHOLDS = (0.02, 0.05, 0.10)  # "within 2 / 5 / 10% of the image width"
-
-
-@dataclasses.dataclass(frozen=True)
-class PretrainConfig:
-    name: str = "cpu_tiny"
-    tasks: str = "push_buttons,slide_block_to_color_target"
-    episodes: int = 16  # demos a task to train on (two clips each)
-    val_episodes: int = 4  # held-out demos a task after those
-    demo_seed: int = 0
-    log_every: int = 10
-    ckpt_every: int = 100
-    eval_batch: int = 8  # clips a forward pass in evaluation
-    sim: SimConfig = SimConfig(record_all=True)
-    ego: eg.EgoConfig = eg.EgoConfig()
-    gaze: gaze.GazeConfig = gaze.GazeConfig()
-
-    @property
-    def task_list(self) -> tuple[str, ...]:
-        return tuple(t for t in self.tasks.split(",") if t)
-
-
-def _glc(name: str) -> glclib.GLCConfig:
-    return dataclasses.replace(glclib.GLC_SIZES[name], in_channels=4)  # RGB-D
-
-
-def _sim(name: str) -> SimConfig:
-    return dataclasses.replace(cfgmod.preset(name).sim, record_all=True)
-
-
-# Each video's camera turned by up to 10 degrees (egocentric.EgoConfig.look): the end-effector's
-# pixel then varies between videos as well as along them (docs/gaze.md: the priors' median
-# error on slide_block rises from 3.4-3.7 px to 6.6-7.4 px of 64, on push_buttons from 6.8-7.2
-# to 11.1-11.3 px).
-LOOK = 10.0
-
-PRESETS = {
-    # Two tasks, 16 + 4 demos each, 64 x 64 videos, GLC's cpu_tiny: data and training within
-    # 10 minutes on 2 CPU cores (docs/gaze.md). 64 clips; 600 steps of 8 = 75 epochs.
-    "cpu_tiny": PretrainConfig("cpu_tiny", sim=_sim("cpu_tiny"), ego=eg.EgoConfig(size=64, look=LOOK),
-                               gaze=gaze.GazeConfig(glc=_glc("cpu_tiny"), batch=8, steps=600, peak_lr=1e-2, warmup=30,
-                                                    sigma=1.0)),
-    # The 3 core tasks, 100 + 25 demos, 128 x 128 videos, GLC's gpu_small: 600 clips, 15
-    # epochs at batch 32 is 282 steps; 2000 here.
-    "gpu_small": PretrainConfig("gpu_small", tasks=cfgmod.CORE_TASKS, episodes=100, val_episodes=25, log_every=50,
-                                ckpt_every=500, eval_batch=32, sim=_sim("gpu_small"), ego=eg.EgoConfig(size=128, look=LOOK),
-                                gaze=gaze.GazeConfig(glc=_glc("gpu_small"), batch=32, steps=2000, peak_lr=5e-3, warmup=100,
-                                                     sigma=2.0)),
-    # The paper: 18 tasks x 100 demos x 2 stages = 3,600 videos of 224 x 224 (resized to GLC's
-    # 256), 15 epochs at batch 16 = 3,375 steps.
-    "paper": PretrainConfig("paper", tasks="all", episodes=100, val_episodes=25, log_every=100, ckpt_every=500,
-                            eval_batch=16, sim=_sim("paper"), ego=eg.EgoConfig(size=224, look=LOOK),
-                            gaze=gaze.GazeConfig(glc=_glc("paper"), batch=16, steps=3375, warmup=300)),
-}
-
-RANGES = {
-    "episodes": cfgmod.EPISODES, "val_episodes": cfgmod.EPISODES, "demo_seed": cfgmod.SEED,
-    "log_every": cfgmod.COUNT, "ckpt_every": cfgmod.COUNT, "eval_batch": cfgmod.COUNT,
-    **{k: v for k, v in cfgmod.RANGES.items() if k.startswith("sim.")},
-}
-# Fields a run may change on --resume: how often it logs and saves, and its evaluation batch.
-RESUMABLE = ("log_every", "ckpt_every", "eval_batch")
-
-
-def config_of_args(name: str, overrides: list[str]) -> PretrainConfig:
-    """The preset with --set overrides, every number in range and the tasks known; ConfigError
-    (one line) otherwise. Touches no file."""
-    if name not in PRESETS:
-        raise cfgmod.ConfigError(f"unknown config preset {name!r}; known presets: {', '.join(PRESETS)}")
-    cfg = cfgmod.assign(PRESETS[name], overrides)
-    cfgmod.check_ranges(cfg, RANGES)
-    cfgmod.check_sim(cfg.sim)
-    if cfg.sim.control.record_every <= 0 or not cfg.sim.record_all:
-        raise cfgmod.ConfigError("gaze pretraining renders its videos from motion frames: it needs "
-                                 "sim.record_all=true and sim.control.record_every > 0")
-    if cfg.tasks == "all":
-        from cpjax.sim.tasks import TASKS
-        cfg = dataclasses.replace(cfg, tasks=",".join(TASKS))
-    if not cfg.task_list:
-        raise BadInput("no task given: tasks needs at least one name")
-    for t in cfg.task_list:
-        get_task(t)  # BadInput naming an unknown task
-    return cfg
-
-
-def videos_key(demo_key: str, ego: eg.EgoConfig) -> str:
-    """A short hash naming the videos of the demos `demo_key` (`data.demo_key`: tasks, count,
-    seed, simulator config and code) rendered with `ego`."""
-    blob = json.dumps({"demos": demo_key, "ego": dataclasses.asdict(ego)}, sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -264,37 +180,49 @@ def train(cfg: PretrainConfig, train_clips: vid.Clips, out: Path, resume: bool, 
 
 def run(args) -> int:
     cfg = config_of_args(args.config, args.set)
-    tasks = cfg.task_list
     out = Path(args.out or f"runs/gaze_{cfg.name}")
+    report = pretrain(cfg, out, args.data, args.videos, args.resume)
+    if report is None:
+        return EXIT_DIVERGED
+    print(io.dumps(report))
+    return 0
+
+
+def pretrain(cfg: PretrainConfig, out: Path, data_dir=None, videos_dir=None, resume: bool = False,
+             progress: bool = True) -> dict | None:
+    """The whole pretraining of `cfg` into `out` (module docstring's steps 1-4): its report
+    (also written as out/report.json), or None when a step was not finite (the reason on
+    stderr). data_dir, videos_dir: None for data/demos/<hash> and data/videos/<hash>."""
+    tasks = cfg.task_list
     n_demos = cfg.episodes + cfg.val_episodes
     demo_key = data.demo_key(tasks, n_demos, cfg.demo_seed, cfg.sim)
-    demos_dir = Path(args.data) if args.data else Path("data/demos") / demo_key
-    videos_dir = Path(args.videos) if args.videos else Path("data/videos") / videos_key(demo_key, cfg.ego)
-    loop.check_start(cfg, out, args.resume, RESUMABLE, ("gaze.steps", cfg.gaze.steps))
+    demos_dir = Path(data_dir) if data_dir else Path("data/demos") / demo_key
+    videos_dir = Path(videos_dir) if videos_dir else Path("data/videos") / videos_key(demo_key, cfg.ego)
+    loop.check_start(cfg, out, resume, RESUMABLE, ("gaze.steps", cfg.gaze.steps))
     cli.check_dir(demos_dir, "--data")
     cli.check_dir(videos_dir, "--videos")
     t0 = time.time()
     counts: dict[str, int] = {}
 
-    def progress(what):
-        def show(task, n):
+    def show(what):
+        def shown(task, n):
             counts[what, task] = counts.get((what, task), 0) + n
             sys.stderr.write(f"\r{what} {task}: {counts[what, task]}/{n_demos} ({time.time() - t0:.0f}s) ")
             sys.stderr.flush()
-        return show
+        return shown
 
-    data.ensure_demos(demos_dir, tasks, n_demos, cfg.demo_seed, cfg.sim, progress("demos"))
+    data.ensure_demos(demos_dir, tasks, n_demos, cfg.demo_seed, cfg.sim, show("demos"))
     t_demos = time.time() - t0
-    vid.ensure_videos(videos_dir, demos_dir, tasks, cfg.ego, cfg.sim.control.record_every, progress("videos"))
+    vid.ensure_videos(videos_dir, demos_dir, tasks, cfg.ego, cfg.sim.control.record_every, show("videos"))
     if counts:
         sys.stderr.write("\n")
     t_videos = time.time() - t0 - t_demos
     size = cfg.gaze.glc.image_size
     split = {"train": (0, cfg.episodes), "val": (cfg.episodes, n_demos)}
     train_clips = vid.load_clips(videos_dir, tasks, split["train"], "virtual", size)
-    res = train(cfg, train_clips, out, args.resume)
+    res = train(cfg, train_clips, out, resume, progress)
     if res is None:
-        return EXIT_DIVERGED
+        return None
     state, last, t_train, rate = res
     report = {"config": cfg.name, "out": str(out), "data": str(demos_dir), "videos": str(videos_dir),
               "device": jax.devices()[0].device_kind, "tasks": list(tasks), "train_clips": len(train_clips.task),
@@ -309,10 +237,34 @@ def run(args) -> int:
         report[source]["val_clips"] = len(val.task)
     report["eval_seconds"] = round(time.time() - t_eval, 1)
     report["total_seconds"] = round(time.time() - t0, 1)
-    text = io.dumps(report)
-    io.write_text(out / REPORT_NAME, text + "\n")
-    print(text)
-    return 0
+    io.write_text(out / REPORT_NAME, io.dumps(report) + "\n")
+    return report
+
+
+def pretrained_dir(cfg: PretrainConfig, root: str | os.PathLike = "data") -> Path:
+    """Where `ensure_pretrained` keeps the pretraining of `cfg`: root/gaze/<hash of every field
+    of cfg and of its demos' key> (which holds the simulator's code fingerprint)."""
+    demo_key = data.demo_key(cfg.task_list, cfg.episodes + cfg.val_episodes, cfg.demo_seed, cfg.sim)
+    return Path(root) / "gaze" / hashlib.sha256(f"{pretrain_key(cfg)} {demo_key}".encode()).hexdigest()[:12]
+
+
+def ensure_pretrained(cfg: PretrainConfig, root: str | os.PathLike = "data") -> tuple[glclib.GLCParams, Path]:
+    """The pretrained GLC of `cfg` and its run directory (`pretrained_dir`): run the whole
+    pretraining there first unless a finished one (its report.json) is there, continuing a
+    checkpoint a stopped one left, with its demos and videos in root/demos and root/videos
+    (the commands' own layout under data/). What variants D, E and F freeze; they share it
+    when their configs name the same pretraining. TrainError when a step is not finite."""
+    out = pretrained_dir(cfg, root)
+    if not (out / REPORT_NAME).exists():
+        sys.stderr.write(f"gaze pretraining ({cfg.name}) into {out}\n")
+        demo_key = data.demo_key(cfg.task_list, cfg.episodes + cfg.val_episodes, cfg.demo_seed, cfg.sim)
+        root = Path(root)
+        report = pretrain(cfg, out, root / "demos" / demo_key, root / "videos" / videos_key(demo_key, cfg.ego),
+                          resume=(out / CKPT_NAME / "meta.json").exists())
+        if report is None:
+            raise loop.TrainError(f"the gaze pretraining in {out} stopped at a non-finite step")
+    state = checkpoint.restore(out / CKPT_NAME, gaze.init_gaze_state(cfg.gaze), cfg, RESUMABLE)
+    return jax.tree.map(jnp.asarray, state.params), out
 
 
 def main(argv=None) -> int:

@@ -21,15 +21,19 @@ import jax.numpy as jnp
 from cpjax import config as cfgmod
 from cpjax import geometry as geo
 from cpjax import optim
+from cpjax.optim import all_finite
 from cpjax.losses import ActionLogits, ActionTargets, action_loss, cycle_ap, loss_of_pairs, soft_cross_entropy
 from cpjax.nets import policy
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import heatmap as hmlib
+from cpjax.nets.dynamic import ClipFrames
+from cpjax.render import egocentric as eg
 from cpjax.render import keypoints as kplib
 from cpjax.schema import Sample, action_parts
 from cpjax.train import data, inputs
 from cpjax.train.distributed import batch_sharding
+from cpjax.train.gaze_presets import dynamic_spec
 from cpjax.train.state import TrainState, make_optimizer, schedule
 
 
@@ -47,6 +51,8 @@ class Prepared(NamedTuple):
     proprio: jax.Array  # [B, PROPRIO_SIZE] the samples' proprioception, its hand pose moved with the scene
     kp1: kplib.Keypoints | None = None  # L_cgc's keypoints of views1 (variants with it), else None
     kp2: kplib.Keypoints | None = None  # and of views2 (train.cgc_stage2)
+    dyn: policy.DynBatch | None = None  # the dynamic views (dual-stream variants), augmented with the cloud
+    dtarget: jax.Array | None = None  # [B, S_d, S_d] the dynamic view's translation target (heatmap variants)
 
 
 def keypoint_config(cfg) -> kplib.KeypointConfig:
@@ -60,10 +66,13 @@ def keypoint_config(cfg) -> kplib.KeypointConfig:
                                 mode="noisy" if t.cgc_noisy else "exact")
 
 
-def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True) -> Prepared:
+def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True, frames: ClipFrames | None = None) -> Prepared:
     """One sample (vmap this): its views (`inputs.views`, augmented when `train`), stage 2's
     views about the (noisy, when `train`) true point, the targets and, for a variant trained
-    with L_cgc, the keypoints of those views (computed here, from the views as augmented)."""
+    with L_cgc, the keypoints of those views (computed here, from the views as augmented).
+    A dual-stream variant also gets each stage's dynamic view of the sample's clip `frames`
+    ([T, ...], `data.load_clip_frames`), moved by the same augmentation, stage 2's zoomed
+    about the same centre as its static views, and the true point's pixel and target there."""
     net, t = cfg.net, cfg.train
     k_aug, k_noise = jax.random.split(key)
     inp = inputs.views(s.obs, cfg, k_aug if train else None, action=s.action, task=s.task)
@@ -78,9 +87,22 @@ def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True) -> Prepared:
     with jax.named_scope("keypoints"):
         kp1 = kplib.keypoints(k_kp1, inp.views.images, cams1, keypoint_config(cfg)) if on1 else None
         kp2 = kplib.keypoints(k_kp2, views2, cams2, keypoint_config(cfg)) if on2 else None
+    dyn = dtarget = None
+    spec = dynamic_spec(cfg)
+    if spec is not None:
+        if frames is None:
+            raise ValueError(f"variant {cfg.variant} reads each sample's clip: pass its frames (data.load_clip_frames)")
+        with jax.named_scope("dynamic_views"):  # one cloud an instant for both stages
+            centres = (None, point + noise) if spec.heatmap else (point + noise,)
+            clips = eg.policy_clips(frames.rgb, frames.depth, frames.intrinsics, frames.cam2world, frames.virtual,
+                                    inp.transform, centres, spec.ego, spec.glc.image_size)
+            c2 = clips[-1]
+            duv = hmlib.project_point(c2.camera, point)[0][0]
+            dyn = policy.DynBatch(clips[0].frames if spec.heatmap else None, c2.frames, duv)
+            dtarget = hmlib.heatmap_targets(c2.camera, point)[0] if spec.heatmap else None
     return Prepared(inp.views.images, views2, hmlib.heatmap_targets(cams1, point), hmlib.heatmap_targets(cams2, point),
                     uv2, geo.quat_to_euler_bins(a.quat, net.rot_bins), (a.gripper_open[0] > 0.5).astype(jnp.int32),
-                    (a.ignore_collision[0] > 0.5).astype(jnp.int32), inp.proprio, kp1, kp2)
+                    (a.ignore_collision[0] > 0.5).astype(jnp.int32), inp.proprio, kp1, kp2, dyn, dtarget)
 
 
 def cgc_term(feats: jax.Array, kp: kplib.Keypoints, scale: float, cfg, prefix: str):
@@ -107,20 +129,30 @@ def cgc_term(feats: jax.Array, kp: kplib.Keypoints, scale: float, cfg, prefix: s
     return loss, metrics
 
 
-def loss_fn(params, batch: Sample, prep: Prepared, cfg):
+def loss_fn(params, batch: Sample, prep: Prepared, cfg, glc_params=None):
     """L_action (stage 1's heatmap CE + stage 2's action loss: heatmaps, rotation, gripper,
     collision), plus train.cgc_weight x L_cgc for a variant trained with it (the mean of the
-    stages' terms, `cgc_term`). Metrics: every part, "action" and "total"."""
+    stages' terms, `cgc_term`). With the dynamic view's heatmap a stage's translation CE is the
+    mean over its four views (the dynamic one's target: the Gaussian at the true point's pixel,
+    none when it is out of view), as RVT-2 averages over its views. glc_params: the frozen GLC
+    of variants D-F. Metrics: every part, "action" and "total"."""
     kuv1 = None if prep.kp1 is None else prep.kp1.uv
     kuv2 = None if prep.kp2 is None else prep.kp2.uv
     out = policy.forward_train(params, prep.views1, prep.views2, prep.proprio, batch.tokens, batch.token_mask,
-                               prep.uv2, prep.rot_bins, cfg.net, kuv1, kuv2)
+                               prep.uv2, prep.rot_bins, cfg.net, kuv1, kuv2, prep.dyn, glc_params, dynamic_spec(cfg))
     b, v = out.heat1.shape[:2]
     trans1 = jnp.mean(soft_cross_entropy(out.heat1.reshape(b, v, -1), prep.targets1.reshape(b, v, -1)))
     loss2, metrics = action_loss(
         ActionLogits(out.heat2, out.head.rot, out.head.gripper, out.head.collision),
         ActionTargets(prep.targets2, prep.rot_bins, prep.gripper, prep.collision))
     metrics = {"trans1": trans1, **{("trans2" if k == "trans" else k): x for k, x in metrics.items()}}
+    if out.dheat1 is not None:  # a stage's 3 static views' mean and its dynamic view's CE, over 4 views
+        for i, dheat in ((1, out.dheat1), (2, out.dheat2)):
+            ce = jnp.mean(soft_cross_entropy(dheat.reshape(b, -1), prep.dtarget.reshape(b, -1)))
+            metrics[f"dyn{i}"] = ce
+            metrics[f"trans{i}"] = (v * metrics[f"trans{i}"] + ce) / (v + 1)
+        trans1 = metrics["trans1"]
+        loss2 = sum(metrics[k] for k in ("trans2", "rot_x", "rot_y", "rot_z", "gripper", "collision"))
     total = loss2 + trans1
     metrics["action"] = total
     terms = []
@@ -136,15 +168,6 @@ def loss_fn(params, batch: Sample, prep: Prepared, cfg):
     return total, metrics
 
 
-def all_finite(tree) -> jax.Array:
-    """bool []: every floating leaf of `tree` is finite. Integer leaves (the step, LAMB's count,
-    8-bit moments' uint8 codes) hold no inf or nan and are skipped; a quantised moment's float32
-    absmax is checked, and carries any inf or nan of the moment it scales. One `jnp.all` over
-    one `isfinite(...).all()` a leaf."""
-    flags = [jnp.isfinite(x).all() for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
-    return jnp.all(jnp.stack(flags)) if flags else jnp.bool_(True)
-
-
 def make_train_step(cfg, mesh, params):
     """The jitted train step for `cfg` over the devices of `mesh` (axis "data"): the batch is
     split over devices, parameters and optimizer state are replicated (data parallel; one
@@ -155,20 +178,21 @@ def make_train_step(cfg, mesh, params):
     opt = make_optimizer(cfg, params)
     lr = schedule(cfg)
 
-    def step(state: TrainState, samples: Sample, index: data.TaskIndex):
+    def step(state: TrainState, samples: Sample, index: data.TaskIndex, frames: ClipFrames | None = None):
         key, k_draw, k_prep = jax.random.split(state.key, 3)
         with jax.named_scope("prepare"):  # the scopes label the profiler's kernels
             idx = data.draw(k_draw, index, bsz)
             batch = jax.lax.with_sharding_constraint(data.gather(samples, idx), batch_sharding(mesh))
-            prep = jax.vmap(lambda k, s: prepare_one(k, s, cfg))(jax.random.split(k_prep, bsz), batch)
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, prep, cfg)
+            clips = None if frames is None else jax.tree.map(lambda x: x[batch.clip], frames)  # [B, T, ...]
+            prep = jax.vmap(lambda k, s, f: prepare_one(k, s, cfg, frames=f))(jax.random.split(k_prep, bsz), batch, clips)
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, batch, prep, cfg, state.frozen)
         with jax.named_scope("optimizer"):
             updates, opt_state = opt.update(grads, state.opt_state, state.params)
             params = optim.apply_updates(state.params, updates)
             grad_norm = optim.global_norm(grads)
             finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & all_finite((params, opt_state))
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
-            new = keep(TrainState(params, opt_state, state.step + 1, key), state)
+            new = keep(TrainState(params, opt_state, state.step + 1, key, state.frozen), state)
         metrics = dict(metrics, grad_norm=grad_norm, finite=finite, lr=lr(state.step))
         return new, metrics
 

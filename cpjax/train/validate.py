@@ -17,6 +17,7 @@ task, trains on the first train.episodes and validates on the rest: `validation.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -41,15 +42,18 @@ ROT_WITHIN_DEG = 10.0
 
 @functools.lru_cache(maxsize=None)
 def _infer_fn(cfg):
-    return jax.jit(lambda params, s: inputs.infer(params, s.obs, s.tokens, s.token_mask, cfg))
+    return jax.jit(lambda params, s, frames, glc: inputs.infer(params, s.obs, s.tokens, s.token_mask, cfg, frames, glc))
 
 
-def predict(params, samples: Sample, cfg, batch: int = 64, mesh=None) -> policy.Inference:
+def predict(params, samples: Sample, cfg, batch: int = 64, mesh=None, frames=None, glc_params=None) -> policy.Inference:
     """The policy's Inference for every sample (host arrays [N, ...]), in batches of `batch`
-    (rounded up to a multiple of the device count) split over the devices of `mesh`."""
+    (rounded up to a multiple of the device count) split over the devices of `mesh`. A
+    dual-stream variant reads each sample's clip from the frame table `frames`
+    (`data.load_training`) and, for D-F, the frozen GLC `glc_params`."""
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     params = jax.tree.map(lambda x: global_array(local_value(x), rep), policy.for_inference(params))
+    glc_params = None if glc_params is None else jax.tree.map(lambda x: global_array(local_value(x), rep), glc_params)
     n = int(samples.action.shape[0])
     b = -(-min(batch, max(n, 1)) // mesh.size) * mesh.size
     fn = _infer_fn(cfg)
@@ -57,7 +61,9 @@ def predict(params, samples: Sample, cfg, batch: int = 64, mesh=None) -> policy.
     for lo in range(0, n, b):
         idx = np.minimum(np.arange(lo, lo + b), n - 1)  # the last batch repeats the last sample
         chunk = jax.tree.map(lambda x, i=idx: global_array(np.asarray(x)[i], env), samples)
-        out = fn(params, chunk)
+        clips = None if frames is None else jax.tree.map(
+            lambda x, i=idx: global_array(np.asarray(x)[np.asarray(samples.clip)[i]], env), frames)
+        out = fn(params, chunk, clips, glc_params)
         outs.append(jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), out))
     return policy.Inference(*[np.concatenate(f)[:n] for f in zip(*outs)])
 
@@ -136,14 +142,14 @@ def summarise(pred: policy.Inference, samples: Sample, symmetry: int, demos: int
 
 
 def validate(params, cfg, data_dir, tasks: tuple[str, ...], first: int, count: int, vocab: tuple[str, ...],
-             mesh=None, verify: bool = True) -> dict:
+             mesh=None, verify: bool = True, glc_params=None) -> dict:
     """{task: summarise(...)} over each task's successful demos first..first+count-1 of the
     dataset in `data_dir` (checksums checked unless not `verify`), instructions tokenised with
-    the policy's vocabulary `vocab`. Raises data.DataError (too few demos, none successful,
-    unreadable)."""
-    samples, index = data.load_samples(data_dir, tasks, cfg.net.text_len, cfg.net.text_vocab, vocab,
-                                       episodes=(first, first + count), verify=verify)
-    pred = predict(params, samples, cfg, batch=cfg.train.batch, mesh=mesh)
+    the policy's vocabulary `vocab`; glc_params: the frozen GLC of variants D-F. Raises
+    data.DataError (too few demos, none successful, unreadable)."""
+    samples, index, frames = data.load_training(data_dir, dataclasses.replace(cfg, train=dataclasses.replace(
+        cfg.train, tasks=",".join(tasks))), vocab, episodes=(first, first + count), verify=verify)
+    pred = predict(params, samples, cfg, batch=cfg.train.batch, mesh=mesh, frames=frames, glc_params=glc_params)
     out = {}
     for t, name in enumerate(tasks):
         lo, hi = int(index.starts[t]), int(index.starts[t] + index.counts[t])

@@ -194,7 +194,7 @@ def test_views_are_the_same_for_training_and_inference(compiled):
     prep = jax.vmap(lambda s: prepare_one(jax.random.PRNGKey(0), s, cfg, train=False))(batch)
     seen = {}
 
-    def capture(params, views, proprio, tokens, mask, net):
+    def capture(params, views, proprio, tokens, mask, net, frames=None, glc_params=None, spec=None):
         seen["views"], seen["proprio"] = views, proprio
         return policy.Inference(jnp.zeros((4, 9)), jnp.zeros((4, 3)))
 
