@@ -78,7 +78,7 @@ for job in "$@"; do
     cgccost) for c in ${CGC_CONFIGS:-gpu_small paper}; do timeout "${CGC_TIMEOUT:-200}" python3 benchmarks/cgc_cost.py --config $c \
                --batch "${CGC_BATCH:-64}" --iters 10 --out "$OUT/cgc_cost_$c.json" 2>&1 | grep -v -i warp | tail -4; done ;;
     dualinfer) timeout "${DUALINFER_TIMEOUT:-300}" python3 benchmarks/dual_inference.py --config "${DUALINFER_CONFIG:-gpu_small}" \
-           --batches "${DUALINFER_BATCHES:-1,512}" --out "$OUT/dual_inference.json" 2>&1 | grep -v -i warp | tail -6 ;;
+           --batches "${DUALINFER_BATCHES:-1,512}" --variants "${DUALINFER_VARIANTS:-A,F}" --out "$OUT/dual_inference.json" 2>&1 | grep -v -i warp | tail -6 ;;
     variantsteps) timeout "${VSTEPS_TIMEOUT:-300}" python3 benchmarks/variant_steps.py --config "${VSTEPS_CONFIG:-gpu_small}" \
            --variants "${VSTEPS_VARIANTS:-A,E,F,C}" --out "$OUT/variant_steps.json" 2>&1 | grep -v -i warp | tail -6 ;;
     glcfwd) timeout "${GLCFWD_TIMEOUT:-240}" python3 benchmarks/glc_forward.py --out "$OUT/glc_forward.json" ${GLCFWD_ARGS:-} 2>&1 | grep -v -i warp | tail -6 ;;

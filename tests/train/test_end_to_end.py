@@ -128,7 +128,7 @@ def test_evaluation_compiles_while_training_runs(run):
     (["--set", "train.stepz=3"], "unknown config field 'train.stepz'"),
     (["--set", "train.steps=x"], "malformed value for 'train.steps'"),
     (["--set", "train.tasks=open_sesame"], "unknown task 'open_sesame'"),
-    (["--set", "variant=C"], "unknown variant 'C'"),
+    (["--set", "variant=G"], "unknown variant 'G'"),
     (["--set", "net.image_size=50"], "not a multiple of net.patch"),
     (["--set", "net.remat_policy=most"], "malformed value for 'net.remat_policy'"),
 ])
