@@ -167,6 +167,15 @@ def _label(cam: camlib.VirtualCamera, point: jax.Array) -> tuple[jax.Array, jax.
     return uv, camlib.visible(cam, uv, z)
 
 
+def _zoomed(cloud: cl.Cloud, rot_w: jax.Array, origin: jax.Array, centre: jax.Array, cfg: EgoConfig):
+    """Stage 2's (camera, cloud) about `centre` (cube units): the cloud and the camera's
+    origin scaled by cfg.zoom about it, only the points inside the zoomed box kept."""
+    z = jnp.float32(cfg.zoom)
+    pts = z * (cloud.xyz - centre)
+    inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
+    return virtual_camera(rot_w, z * (origin - centre), cfg), cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside)
+
+
 def _draw(cam: camlib.VirtualCamera, cloud: cl.Cloud, radius: int) -> tuple[jax.Array, jax.Array]:
     img = vw.render_views(cam, cloud.xyz, cloud.rgb, cloud.valid, radius=radius).images[0]
     rgb = jnp.round(jnp.clip(img[..., 3:6], 0.0, 1.0) * 255.0).astype(jnp.uint8)
@@ -205,12 +214,9 @@ def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2worl
     uv1, vis1 = _label(cam1, ee)
     # Stage 2: scale the cloud and the camera about the target; keep the zoomed box.
     c = cl.normalise(target)
-    s = jnp.float32(cfg.zoom)
-    pts = s * (cloud.xyz - c)
-    inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
-    cam2 = virtual_camera(rot_w, s * (origin - c), cfg)
-    rgb2, depth2 = _draw(cam2, cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside), cfg.radius)
-    ee2 = s * (ee - c)
+    cam2, zoomed = _zoomed(cloud, rot_w, origin, c, cfg)
+    rgb2, depth2 = _draw(cam2, zoomed, cfg.radius)
+    ee2 = jnp.float32(cfg.zoom) * (ee - c)
     uv2, vis2 = _label(cam2, ee2)
     vis2 = vis2 & jnp.all(jnp.abs(ee2) <= 1.0)
     return EgoFrame(jnp.stack([rgb1, rgb2]), jnp.stack([depth1, depth2]), jnp.stack([uv1, uv2]), jnp.stack([vis1, vis2]))
@@ -284,14 +290,9 @@ def policy_clips(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2wo
         rot_w, origin = pose(vc2w)
         out = []
         for centre in centres:
-            if centre is None:
-                img, dep = _draw(virtual_camera(rot_w, origin, cfg), cloud, cfg.radius)
-            else:
-                z = jnp.float32(cfg.zoom)
-                pts = z * (cloud.xyz - centre)
-                inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
-                zoomed = cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside)
-                img, dep = _draw(virtual_camera(rot_w, z * (origin - centre), cfg), zoomed, cfg.radius)
+            cam, drawn = (virtual_camera(rot_w, origin, cfg), cloud) if centre is None else \
+                _zoomed(cloud, rot_w, origin, centre, cfg)
+            img, dep = _draw(cam, drawn, cfg.radius)
             out.append(to_glc_input(img, dep, size))
         return tuple(out)
 

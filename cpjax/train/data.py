@@ -173,16 +173,9 @@ def _load(root, tasks, text_len, text_vocab, vocab, successful_only, episodes, v
         if listed and episodes is not None and held < episodes[1]:  # refused before reading any shard
             lo, hi = episodes
             raise DataError(f"{root}: {name!r} has {held} demos, fewer than the {hi} asked for (demos {lo}..{hi - 1})")
-        try:
-            # Only what a sample holds: the other images (wrist or motion videos, or the
-            # keyframes' for motion samples) stay on disk (still checksummed).
-            d = dataset.load_task(root, name, verify=verify, fields=wanted)
-        except dataset.DatasetError as e:
-            raise DataError(str(e)) from None
-        except (OSError, ValueError, KeyError) as e:
-            raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
-        if episodes is not None:
-            d = {k: v[episodes[0]:episodes[1]] for k, v in d.items()}
+        # Only what a sample holds: the other images (wrist or motion videos, or the
+        # keyframes' for motion samples) stay on disk (still checksummed).
+        d = _read_task(root, name, wanted, verify, episodes)
         k = d["action"].shape[1]
         keep = np.arange(k)[None, :] < d["n_keyframes"][:, None]  # [E, K]
         if successful_only:
@@ -238,24 +231,20 @@ def load_clip_frames(root: str | os.PathLike, tasks: tuple[str, ...], length: in
     the wrist along that whole sequence (`render.egocentric.virtual_poses`, starting at the
     first observation, turned by the demo's look offset `video_key(episode)`), with `ego` the
     pretraining videos' camera; the table holds the cameras' pixels at ego.stride
-    (`render.egocentric.subsample_cameras`), what the dynamic view draws. Raises DataError as `load_samples` does, and when the demos
-    hold no motion frames."""
+    (`render.egocentric.subsample_cameras`), what the dynamic view draws. Raises DataError as
+    `load_samples` does, and when the demos hold no motion frames."""
     if episodes is not None and not 0 <= episodes[0] < episodes[1]:
         raise DataError(f"{root}: demos {episodes[0]}..{episodes[1] - 1} is not a range of demos")
     tables, clips, base = [], [], 0
     for name in tasks:
         try:
             listed = dataset.load_manifest(root)["tasks"].get(name, {}).get("fields", {})
-            if listed and "motion_rgb" not in listed:
-                raise DataError(f"{root}: the demos of {name!r} hold no motion frames (no 'motion_rgb'): the "
-                                "dynamic-view stream's clips need demos made with sim.record_all=true")
-            d = dataset.load_task(root, name, verify=verify, fields=CLIP_FIELDS)
         except dataset.DatasetError as e:
             raise DataError(str(e)) from None
-        except (OSError, ValueError, KeyError) as e:
-            raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
-        if episodes is not None:
-            d = {k: v[episodes[0]:episodes[1]] for k, v in d.items()}
+        if listed and "motion_rgb" not in listed:
+            raise DataError(f"{root}: the demos of {name!r} hold no motion frames (no 'motion_rgb'): the "
+                            "dynamic-view stream's clips need demos made with sim.record_all=true")
+        d = _read_task(root, name, CLIP_FIELDS, verify, episodes)
         t = d["motion_rgb"].shape[2]
         for e in range(len(d["success"])):
             n = int(d["n_keyframes"][e])
@@ -296,6 +285,18 @@ def load_training(root: str | os.PathLike, cfg, vocab: tuple[str, ...], episodes
     if len(clip) != len(samples.action):  # the two walk the same demos in the same order
         raise DataError(f"{root}: {len(clip)} clips for {len(samples.action)} samples")
     return samples._replace(clip=clip), index, frames
+
+
+def _read_task(root, name: str, fields, verify: bool, episodes: tuple[int, int] | None) -> dict:
+    """`fields` of task `name`'s demos (demos episodes[0]..episodes[1]-1; None: all), DataError
+    naming what cannot be read."""
+    try:
+        d = dataset.load_task(root, name, verify=verify, fields=fields)
+    except dataset.DatasetError as e:
+        raise DataError(str(e)) from None
+    except (OSError, ValueError, KeyError) as e:
+        raise DataError(f"{root}: cannot read the demos of {name!r} ({e})") from None
+    return d if episodes is None else {k: v[episodes[0]:episodes[1]] for k, v in d.items()}
 
 
 def draw(key: jax.Array, index: TaskIndex, batch: int) -> jax.Array:
