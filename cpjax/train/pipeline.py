@@ -96,12 +96,17 @@ def run(args) -> int:
     t_demos = time.time() - t0
     expert = data.demo_success(data_dir, tasks)
     frozen, gaze_dir, t_gaze = None, None, 0.0
-    if cfg.variant in cfgmod.PRETRAINED_VARIANTS:
-        try:  # every process pretrains alike (the same seed and demos) or finds process 0's run
-            frozen, gaze_dir = pretrain_gaze.ensure_pretrained(gaze_presets.of_policy(cfg), cache)
-        except loop.TrainError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return EXIT_DIVERGED
+    if cfg.variant in cfgmod.PRETRAINED_VARIANTS and not args.resume:  # a resumed run's is in its checkpoint
+        # As the demos: process 0 first; the others then find its run (shared disk) or make the same one.
+        for turn in (True, False):
+            if is_writer() == turn:
+                try:
+                    frozen, gaze_dir = pretrain_gaze.ensure_pretrained(gaze_presets.of_policy(cfg), cache)
+                except loop.TrainError as e:
+                    print(f"error: {e}", file=sys.stderr)
+                    return EXIT_DIVERGED
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"gaze {turn}")
         t_gaze = time.time() - t0 - t_demos
     ahead = None if args.no_eval else _precompile_eval(cfg, tasks, args.video)
     try:
