@@ -1,9 +1,10 @@
 """`python -m cpjax.train --set variant=F` end to end on the CPU, at toy sizes: demos recorded
 with every camera, the gaze pretraining run into the cache, training with the frozen GLC,
-validation and an evaluation sweep with the clip ring in the loop; then variant D finds the
-same pretraining instead of running another, and a checkpoint's frozen GLC is the
-pretraining's."""
+validation and an evaluation sweep with the clip ring in the loop; a checkpoint's frozen GLC
+is the pretraining's, and variants D and E find the same pretraining instead of running
+another."""
 
+import dataclasses
 import json
 
 import jax
@@ -31,7 +32,7 @@ def cache(tmp_path_factory):
     return tmp_path_factory.mktemp("dual_cache")
 
 
-def test_variant_f_runs_the_whole_pipeline_and_d_reuses_its_pretraining(cache, tmp_path, capsys):
+def test_variant_f_runs_the_whole_pipeline_and_d_e_reuse_its_pretraining(cache, tmp_path, capsys):
     rc = main(["--set", "variant=F", "--cache", str(cache), "--out", str(tmp_path / "F")] + TOY)
     assert rc == 0
     rep = _report(capsys)
@@ -45,9 +46,14 @@ def test_variant_f_runs_the_whole_pipeline_and_d_reuses_its_pretraining(cache, t
     pre = gaze_presets.of_policy(cfg)
     gz = checkpoint.restore(f"{rep['gaze']}/checkpoint", gaze.init_gaze_state(pre.gaze), pre, gaze_presets.RESUMABLE)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.frozen), jax.tree.leaves(gz.params)))
-    # D names the same pretraining: found in the cache, not run again.
-    rc = main(["--set", "variant=D", "--cache", str(cache), "--out", str(tmp_path / "D"), "--no-eval"] + TOY)
-    assert rc == 0
-    rep_d = _report(capsys)
-    assert rep_d["gaze"] == rep["gaze"] and rep_d["gaze_seconds"] < 10
-    assert len(list((cache / "gaze").iterdir())) == 1
+    # D and E name the same pretraining: found in the cache, not run again (the pipeline calls
+    # ensure_pretrained with the config's of_policy, which is F's).
+    from cpjax.train import pretrain_gaze
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pretrain_gaze, "pretrain", lambda *a, **k: pytest.fail("pretrained again"))
+        for v in ("D", "E"):
+            other = dataclasses.replace(cfg, variant=v)
+            params, where = pretrain_gaze.ensure_pretrained(gaze_presets.of_policy(other), cache)
+            assert str(where) == rep["gaze"]
+            assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(gz.params)))
