@@ -77,7 +77,7 @@ class ClipFrames(NamedTuple):
 
 class DynParams(NamedTuple):
     proj: layers.Linear  # t 2 D -> C: LP of Eq. 2, over a spatial token's time slices
-    heat: glclib.Conv3D  # (T', 3, 3), 1 -> 1: the saliency maps compressed over time (None without the heatmap)
+    heat: glclib.Conv3D | None  # (T', 3, 3), 1 -> 1: the saliency maps compressed over time (None without the heatmap)
 
 
 def init_dynamic(key: jax.Array, spec: DynamicSpec, width: int) -> DynParams:

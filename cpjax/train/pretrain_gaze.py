@@ -189,15 +189,15 @@ def run(args) -> int:
 
 
 def pretrain(cfg: PretrainConfig, out: Path, data_dir=None, videos_dir=None, resume: bool = False,
-             progress: bool = True) -> dict | None:
+             progress: bool = True, cache: str | os.PathLike = "data") -> dict | None:
     """The whole pretraining of `cfg` into `out` (module docstring's steps 1-4): its report
     (also written as out/report.json), or None when a step was not finite (the reason on
-    stderr). data_dir, videos_dir: None for data/demos/<hash> and data/videos/<hash>."""
+    stderr). data_dir, videos_dir: None for cache/demos/<hash> and cache/videos/<hash>."""
     tasks = cfg.task_list
     n_demos = cfg.episodes + cfg.val_episodes
     demo_key = data.demo_key(tasks, n_demos, cfg.demo_seed, cfg.sim)
-    demos_dir = Path(data_dir) if data_dir else Path("data/demos") / demo_key
-    videos_dir = Path(videos_dir) if videos_dir else Path("data/videos") / videos_key(demo_key, cfg.ego)
+    demos_dir = Path(data_dir) if data_dir else Path(cache) / "demos" / demo_key
+    videos_dir = Path(videos_dir) if videos_dir else Path(cache) / "videos" / videos_key(demo_key, cfg.ego)
     loop.check_start(cfg, out, resume, RESUMABLE, ("gaze.steps", cfg.gaze.steps))
     cli.check_dir(demos_dir, "--data")
     cli.check_dir(videos_dir, "--videos")
@@ -257,10 +257,7 @@ def ensure_pretrained(cfg: PretrainConfig, root: str | os.PathLike = "data") -> 
     out = pretrained_dir(cfg, root)
     if not (out / REPORT_NAME).exists():
         sys.stderr.write(f"gaze pretraining ({cfg.name}) into {out}\n")
-        demo_key = data.demo_key(cfg.task_list, cfg.episodes + cfg.val_episodes, cfg.demo_seed, cfg.sim)
-        root = Path(root)
-        report = pretrain(cfg, out, root / "demos" / demo_key, root / "videos" / videos_key(demo_key, cfg.ego),
-                          resume=(out / CKPT_NAME / "meta.json").exists())
+        report = pretrain(cfg, out, resume=(out / CKPT_NAME / "meta.json").exists(), cache=root)
         if report is None:
             raise loop.TrainError(f"the gaze pretraining in {out} stopped at a non-finite step")
     state = checkpoint.restore(out / CKPT_NAME, gaze.init_gaze_state(cfg.gaze), cfg, RESUMABLE)

@@ -49,10 +49,10 @@ def init_state(cfg, frozen: glclib.GLCParams | None = None) -> TrainState:
     spec = dynamic_spec(cfg)
     params = policy.init_policy(k_init, cfg.net, cfgmod.cgc_stages(cfg), spec)
     opt = make_optimizer(cfg, params)
-    if spec is not None and not spec.trainable and frozen is None:
-        frozen = glclib.init_glc(jax.random.PRNGKey(0), spec.glc)
-    elif spec is None or spec.trainable:
+    if spec is None or spec.trainable:
         frozen = None
+    elif frozen is None:
+        frozen = glclib.init_glc(jax.random.PRNGKey(0), spec.glc)
     return TrainState(params, opt.init(params), jnp.zeros((), jnp.int32), key, frozen)
 
 
