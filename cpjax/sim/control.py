@@ -21,6 +21,7 @@ IK lives in `ik.py`, the welds in `grasp.py`, the arm's indices and forward kine
 
 from __future__ import annotations
 
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -36,6 +37,7 @@ from cpjax.sim.robot import Robot, robot_of
 
 # Failure reasons reported in ExecInfo.reason.
 OK, UNREACHABLE, PRE_POSE_UNREACHABLE, BAD_INPUT = 0, 1, 2, 3
+CHUNK = 25  # substeps a chunk of the executor's scans when nothing is recorded (`_run_steps`)
 REASONS = {OK: "ok", UNREACHABLE: "pose unreachable (IK did not converge within tolerance)",
            PRE_POSE_UNREACHABLE: "pre-pose unreachable (IK did not converge within tolerance)",
            BAD_INPUT: "keypose has non-finite values"}
@@ -78,7 +80,13 @@ def _run_steps(d, body, n_steps, cfg, observe):
     step = lambda d, k: (body(d, k), None)  # noqa: E731
 
     if rec <= 0:
-        d, _ = jax.lax.scan(step, d, jnp.arange(n_steps))
+        # Chunks of substeps, a scan in a scan, though nothing is recorded: XLA's CPU backend
+        # runs one flat scan of a phase's 100 MJX substeps 12-16x slower than the same
+        # substeps in chunks of 25 (benchmarks/executor_chunks.py: a keypose of 75 cpu_tiny
+        # environments, 16.6 s against 1.05 s on push_buttons, 2 CPU cores).
+        size = math.gcd(n_steps, CHUNK)
+        ks = jnp.arange(n_steps).reshape(-1, size)
+        d, _ = jax.lax.scan(lambda d, k: (jax.lax.scan(step, d, k)[0], None), d, ks)
         return d, None
     for n in (cfg.arm_steps, cfg.gripper_steps):
         assert n % rec == 0, f"phase length {n} must be a multiple of record_every={rec}"

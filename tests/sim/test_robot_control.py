@@ -133,3 +133,18 @@ def test_execute_compiles_once(exec_fn, d0):
     assert exec_fn._cache_size() == 1
     exec_fn(d0, base.keypose([0.3, 0.1, 0.9], base.top_down_quat(-0.2), 0.0, 0.0))
     assert exec_fn._cache_size() == 1
+
+
+def test_chunked_substeps_are_the_flat_scans_physics(world, exec_fn, d0, monkeypatch):
+    # The executor scans its substeps in chunks of control.CHUNK (XLA's CPU backend runs one
+    # flat scan of them many times slower: benchmarks/executor_chunks.py). The chunks change
+    # the loop, not the physics: one chunk a phase (the flat scan) gives the same state to
+    # float32 rounding (XLA fuses the two loops' bodies differently). Measured after this
+    # keypose: qpos 2.4e-7 and qvel 8.4e-5 apart at most, where one substep more (settle 11)
+    # moves them 9.8e-4 and 4.1e-2.
+    kp = base.keypose([0.2, 0.05, scene.TABLE_Z + 0.025], base.top_down_quat(0.0), 0.0, 0.0)
+    chunked, _ = exec_fn(d0, kp)
+    monkeypatch.setattr(control, "CHUNK", 1 << 30)  # gcd(phase, 2^30) = the phase: one chunk
+    flat, _ = jax.jit(lambda d, k: control.execute(world.mjx_model, d, k, robot.robot_of(world.mjx_model)))(d0, kp)
+    for name, atol in (("qpos", 1e-5), ("qvel", 1e-3), ("ctrl", 1e-5)):
+        np.testing.assert_allclose(getattr(chunked, name), getattr(flat, name), rtol=0, atol=atol)
