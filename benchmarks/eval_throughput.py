@@ -2,7 +2,7 @@
 MJX rollouts), on the tasks that exist.
 
     python benchmarks/eval_throughput.py                                   # gpu_small, 25 x 3 a task
-    python benchmarks/eval_throughput.py --ckpt runs/gpu_small            # a trained policy
+    python benchmarks/eval_throughput.py --ckpt runs/gpu_small            # a trained policy (any variant)
     python benchmarks/eval_throughput.py --tasks all                      # every registered task
     python benchmarks/eval_throughput.py --config cpu_tiny --episodes 2 --seeds 1   # CPU smoke
 
@@ -57,18 +57,21 @@ def main(argv=None):
         if (ckpt / CKPT_NAME / "meta.json").exists():  # a run directory
             ckpt = ckpt / CKPT_NAME
         cfg = checkpoint.config_of(ckpt)
-        params = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.").params
+        state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
+        params, glc = state.params, state.frozen  # frozen: the GLC of variants D-F
         vocab = checkpoint.read_vocab(ckpt)
     else:
         cfg = cfgmod.apply_overrides(cfgmod.preset(args.config), args.set)
-        params = policy.init_policy(jax.random.PRNGKey(0), cfg.net)
+        if cfgmod.is_dual(cfg):
+            raise SystemExit(f"error: variant {cfg.variant} needs a trained checkpoint (--ckpt): its GLC comes from pretraining")
+        params, glc = policy.init_policy(jax.random.PRNGKey(0), cfg.net), None
     tasks = tuple(t.name for t in get_tasks(args.tasks))  # "all" or a comma list (aliases too)
-    res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "trained": bool(args.ckpt),
+    res = {"device": jax.devices()[0].device_kind, "config": cfg.name, "variant": cfg.variant, "trained": bool(args.ckpt),
            "episodes_per_task": args.episodes * args.seeds, "max_steps": cfg.eval.max_steps,
            "full_length": not args.ckpt, "tasks": {}}
     full = not args.ckpt
     t0 = time.perf_counter()
-    r, _ = ev.evaluate(params, cfg, tasks, args.episodes, args.seeds, full_length=full, vocab=vocab)
+    r, _ = ev.evaluate(params, cfg, tasks, args.episodes, args.seeds, full_length=full, vocab=vocab, glc_params=glc)
     wall = time.perf_counter() - t0
     n = args.episodes * args.seeds
     total_s = sum(r[name]["seconds"] for name in tasks)

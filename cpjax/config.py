@@ -238,6 +238,7 @@ RANGES = {
     "sim.control.arc_height": Range(0.0),
     "sim.control.via_iters": Range(1, why="with none the via points stay at the start"),
     "sim.batch": COUNT,
+    "sim.record_stride": COUNT,  # casts every stride-th pixel
     "net.image_size": COUNT,
     "net.patch": COUNT,
     "net.width": COUNT,
@@ -390,12 +391,16 @@ def check_ranges(cfg, ranges: dict) -> None:
 
 
 def check_sim(sim: SimConfig) -> None:
-    """What a SimConfig's ranges cannot say: frames are recorded in whole chunks of a phase."""
+    """What a SimConfig's ranges cannot say: frames are recorded in whole chunks of a phase,
+    and at a stride that divides the cameras' pixels."""
     ctl = sim.control
     for phase in ("arm_steps", "gripper_steps"):
         if ctl.record_every and getattr(ctl, phase) % ctl.record_every:
             raise ConfigError(f"malformed value for 'sim.control.record_every': {ctl.record_every} must divide "
                               f"{phase}={getattr(ctl, phase)}")
+    if sim.scene.image_size % sim.record_stride:
+        raise ConfigError(f"malformed value for 'sim.record_stride': {sim.record_stride} must divide "
+                          f"sim.scene.image_size={sim.scene.image_size}")
 
 
 def assign(cfg, overrides: list[str]):

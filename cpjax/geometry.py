@@ -170,6 +170,18 @@ def intrinsics(fovy_deg: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], np.float32)
 
 
+def strided_intrinsics(k: jax.Array, stride: int) -> jax.Array:
+    """Intrinsics [..., 3, 3] of the camera made of every stride-th pixel row and column of one
+    with intrinsics k: the focal lengths / stride, and the centre moved so that each kept pixel
+    keeps its ray (its centre, at stride * i + 0.5 of the full image, is at i + 0.5 of the
+    strided one: c' = (c + (stride - 1) / 2) / stride). Identity for stride 1."""
+    k = jnp.asarray(k, jnp.float32)
+    if stride == 1:
+        return k
+    s = np.float32(stride)
+    return k.at[..., :2, :2].divide(s).at[..., :2, 2].set((k[..., :2, 2] + 0.5 * (s - 1.0)) / s)
+
+
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     """OpenCV camera-to-world 4x4 for a camera at `eye` looking at `target` (static, NumPy)."""
     eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))

@@ -100,6 +100,8 @@ def test_every_field_has_a_rule():
     ("net.image_size=50", "50 is not a multiple of net.patch=8"),
     ("net.width=66", "66 is not a multiple of net.heads=4"),
     ("sim.control.record_every=7", "'sim.control.record_every': 7 must divide arm_steps=100"),
+    ("sim.record_stride=3", "'sim.record_stride': 3 must divide sim.scene.image_size=128"),
+    ("sim.record_stride=0", "'sim.record_stride': 0 (must be >= 1)"),
     ("variant=G", "unknown variant 'G'; implemented variants: A, B, C, D, E, F"),
     ("train.cgc_stage2=true", "'train.cgc_stage2' is on but variant A trains no L_cgc (variants with it: B, F)"),
     ("train.cgc_tau=0", "'train.cgc_tau': 0.0 (must be > 0.0)"),

@@ -52,6 +52,11 @@ class SimConfig:
     # 4x the wrist frames' rendering and bytes (docs/gaze.md measures it), so off in the
     # policy presets and on in the gaze pretraining's (cpjax.train.pretrain_gaze).
     record_all: bool = False
+    # record_all's frames at every record_stride-th pixel row and column of each camera, the
+    # intrinsics to match (`raycast.render(..., stride=)`): the evaluation of the dual-stream
+    # variants reads motion frames only at its egocentric camera's stride (EgoConfig.stride),
+    # and casting just those rays costs 1 / stride^2 of the full frames.
+    record_stride: int = 1
     render: bool = True  # the cameras at every keyframe (off: physics-only benchmarks)
 
     def without_recording(self) -> "SimConfig":

@@ -473,9 +473,12 @@ def _shade(st, groups, d, table, gtypes, t, gid, origin, ray, forward, shadows):
     return tuple(jnp.where(hit, jnp.clip(row[..., 15 + k] * tex * light[k], 0.0, 1.0), bg[k]) for k in range(3))
 
 
-def _render(world, d, geom_rgba, geom_size, cams, shadows, tile_rows):
+def _render(world, d, geom_rgba, geom_size, cams, shadows, tile_rows, stride):
     st = _static(world)
-    size_hw = world.cfg.image_size
+    full = world.cfg.image_size
+    if full % stride:
+        raise ValueError(f"stride {stride} must divide the image size {full}")
+    size_hw = full // stride
     k_np = world.intrinsics[list(cams)].astype(np.float64)
     if not np.allclose(k_np[:, 2], [0.0, 0.0, 1.0]):
         raise ValueError("intrinsics must have last row (0, 0, 1)")
@@ -508,7 +511,9 @@ def _render(world, d, geom_rgba, geom_size, cams, shadows, tile_rows):
         m_loc = jnp.einsum("gij,cik->cgjk", mat, ray_map)  # [C, G, 3 (local axis), 3 (u, v, 1)]
         local.append((gtype, ids, o_loc, m_loc, sz))
 
-    cols = jnp.arange(size_hw, dtype=jnp.float32) + 0.5
+    # The centres of the kept pixels, in the full image's pixel coordinates: every stride-th
+    # row and column casts the ray it casts at stride 1.
+    cols = jnp.arange(size_hw, dtype=jnp.float32) * stride + 0.5
     tr = math.gcd(size_hw, tile_rows)
 
     def tile(rows):  # rows: [tr] pixel-centre v of this tile
@@ -531,17 +536,17 @@ def _render(world, d, geom_rgba, geom_size, cams, shadows, tile_rows):
         rgb8 = jnp.round(jnp.stack(rgb, -1) * 255.0).astype(jnp.uint8)
         return rgb8, t_safe, gid
 
-    rows = (jnp.arange(size_hw, dtype=jnp.float32) + 0.5).reshape(size_hw // tr, tr)
+    rows = (jnp.arange(size_hw, dtype=jnp.float32) * stride + 0.5).reshape(size_hw // tr, tr)
     if rows.shape[0] == 1:
         rgb, depth, seg = tile(rows[0])
     else:
         rgb, depth, seg = lax.map(tile, rows)  # [T, C, tr, W, ...]
         merge = lambda a: jnp.moveaxis(a, 0, 1).reshape(a.shape[1], size_hw, *a.shape[3:])  # noqa: E731
         rgb, depth, seg = merge(rgb), merge(depth), merge(seg)
-    return Frames(rgb=rgb, depth=depth, seg=seg, K=K, cam2world=c2w)
+    return Frames(rgb=rgb, depth=depth, seg=seg, K=geo.strided_intrinsics(K, stride), cam2world=c2w)
 
 
-@functools.partial(jax.jit, static_argnums=0, static_argnames=("cams", "shadows", "tile_rows"))
+@functools.partial(jax.jit, static_argnums=0, static_argnames=("cams", "shadows", "tile_rows", "stride"))
 def render(
     world: scene.World,
     d,
@@ -551,6 +556,7 @@ def render(
     shadows: bool = False,
     tile_rows: int = 16,
     geom_size: jax.Array | None = None,
+    stride: int = 1,
 ) -> Frames:
     """RGB-D-segmentation frames of one environment's cameras (vmap over environments).
 
@@ -560,9 +566,12 @@ def render(
     scene.CAMERA_NAMES order. shadows: cast a shadow ray toward every active light (the
     model's castshadow flags are ignored). tile_rows: image rows a `lax.map` step (static);
     memory is O(C * tile_rows * W * ngeom). geom_size: optional (ngeom, 3) sizes for per-env
-    size variation. Returns `Frames` with C = len(cams).
+    size variation. stride (static): cast only every stride-th pixel row and column, the
+    same rays as at stride 1, so the frames are stride 1's sliced [::stride, ::stride] and K
+    is `geometry.strided_intrinsics` of the camera's (image_size / stride pixels a side).
+    Returns `Frames` with C = len(cams).
     """
-    return _render(world, d, geom_rgba, geom_size, tuple(cams), shadows, tile_rows)
+    return _render(world, d, geom_rgba, geom_size, tuple(cams), shadows, tile_rows, stride)
 
 
 def render_wrist(world: scene.World, d, geom_rgba: jax.Array | None = None, *, shadows: bool = False, tile_rows: int = 16) -> Frames:

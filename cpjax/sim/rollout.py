@@ -116,7 +116,7 @@ def _motion_observer(world: scene.World, st: EnvState, rb: robot.Robot, cfg: Sim
     def obs(d):
         d = mjx.camlight(m, mjx.kinematics(m, d))
         if cfg.record_all:
-            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows)
+            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows, stride=cfg.record_stride)
             return MotionFrames(fr.rgb, fr.depth, fr.K, fr.cam2world, _proprio(world, d, st.k), robot.tcp_pose(d, rb)[0])
         fr = raycast.render(world, d, st.ep.geom_rgba, cams=wrist, shadows=cfg.shadows)
         return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], robot.tcp_pose(d, rb)[0])

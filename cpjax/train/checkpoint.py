@@ -51,7 +51,7 @@ ADDED_FIELDS = {"train.fold_yaw": False, "net.hand_pose": False,
                 # of them, so the defaults of the time they were added stand in.
                 "train.cgc_weight": 1.0, "train.cgc_tau": 0.01, "train.cgc_zeta": 0.1, "train.cgc_keypoints": 300,
                 "train.cgc_nms_radius": 4, "train.cgc_stage2": False, "train.cgc_noisy": False,
-                "sim.record_all": False,
+                "sim.record_all": False, "sim.record_stride": 1,
                 # The dynamic-view stream's section, added with variants C-F: an older policy
                 # checkpoint is variant A or B, which reads none of it (ADDED_SECTIONS).
                 "dynamic.gaze": "", "dynamic.gaze_set": "", "dynamic.top_k": 64}

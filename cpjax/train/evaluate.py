@@ -66,8 +66,10 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
     multiple of its size), each device stepping its own slice; parameters are replicated."""
     spec = dynamic_spec(cfg)
     rc = cfg.sim.without_recording()
-    if spec is not None:  # every camera along each motion, into the clip ring
-        rc = dataclasses.replace(cfg.sim, record_all=True, render=True)
+    pre = 1  # the motion frames' stride, as the simulator casts them
+    if spec is not None:  # every camera along each motion, into the clip ring, cast at the ego camera's stride
+        pre = spec.ego.stride if cfg.sim.scene.image_size % spec.ego.stride == 0 else 1
+        rc = dataclasses.replace(cfg.sim, record_all=True, render=True, record_stride=pre)
     every = cfg.sim.control.record_every
     max_steps = cfg.eval.max_steps
     front = CAMERA_NAMES.index("front")
@@ -100,7 +102,8 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
             st = jax.tree.map(keep, new, st)
             if ring is not None:
                 f = info.frames
-                pushed = jax.vmap(lambda r, rgb, dep, k_, c2w, key: ringlib.ring_push(r, rgb, dep, k_, c2w, key, spec.ego, every))(
+                pushed = jax.vmap(lambda r, rgb, dep, k_, c2w, key: ringlib.ring_push(r, rgb, dep, k_, c2w, key, spec.ego, every,
+                                                                                      spec.ego.stride // pre))(
                     ring, f.rgb, f.depth, f.intrinsics, f.cam2world, keys)
                 ring = jax.tree.map(keep, pushed, ring)
             n = n + (~done).astype(jnp.int32)

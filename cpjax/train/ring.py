@@ -36,13 +36,16 @@ def ring_start(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2worl
 
 
 def ring_push(ring: ClipFrames, rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array,
-              key: jax.Array, ego: eg.EgoConfig, record_every: int) -> ClipFrames:
+              key: jax.Array, ego: eg.EgoConfig, record_every: int, stride: int | None = None) -> ClipFrames:
     """The ring after a motion whose recorded frames are rgb uint8 [M, 4, H, W, 3], depth
     [M, 4, H, W], intrinsics [M, 4, 3, 3], cam2world [M, 4, 4, 4] (`rollout.MotionFrames`, in
-    time order): the last `length` of the ring's frames and these."""
+    time order): the last `length` of the ring's frames and these. stride: the subsampling
+    still to do to reach the egocentric camera's pixels (default ego.stride, for full frames;
+    1 for frames the simulator already cast at ego.stride, sim.record_stride)."""
     length = ring.rgb.shape[0]
     cam2world = jnp.asarray(cam2world, jnp.float32)
-    rgb, depth, intrinsics = eg.subsample_cameras(rgb, jnp.asarray(depth, jnp.float32), intrinsics, ego.stride)
+    stride = ego.stride if stride is None else stride
+    rgb, depth, intrinsics = eg.subsample_cameras(rgb, jnp.asarray(depth, jnp.float32), intrinsics, stride)
     start = ring.virtual[-1, :3, 3]  # where the follow was
     virtual = eg.virtual_poses(cam2world[:, eg.WRIST], record_every, ego, jax.random.fold_in(key, LOOK_TAG), start=start)
     new = ClipFrames(rgb, jnp.asarray(depth, jnp.float32), intrinsics, cam2world, virtual)

@@ -293,3 +293,27 @@ def test_colour_override_and_camera_subset(world, states, frames):
     both = jax.device_get(jax.jit(jax.vmap(lambda d: raycast.render(world, d, cams=raycast.WRIST, tile_rows=8)))(batch))
     np.testing.assert_array_equal(both.seg[1, 0], frames[1].seg[3])
     np.testing.assert_allclose(both.depth[0, 0], frames[0].depth[3], atol=1e-5)
+
+
+def test_strided_render_casts_the_full_frames_kept_pixels(world, states, frames):
+    """stride=2 casts every other row and column's ray and nothing else: the frames are the
+    stride-1 frames sliced [::2, ::2], and K maps each kept pixel's centre (2i + 0.5 of the
+    full image, i + 0.5 of the strided one) to the ray it had (geometry.strided_intrinsics);
+    the evaluation of the dual-stream variants records motions this way (sim.record_stride)."""
+    half = jax.device_get(raycast.render(world, states[1][1], stride=2))
+    full = frames[1]
+    assert half.rgb.shape == (4, SIZE // 2, SIZE // 2, 3)
+    np.testing.assert_array_equal(half.seg, full.seg[:, ::2, ::2])
+    np.testing.assert_array_equal(half.rgb, full.rgb[:, ::2, ::2])
+    np.testing.assert_allclose(half.depth, full.depth[:, ::2, ::2], atol=1e-6)
+    np.testing.assert_array_equal(half.cam2world, full.cam2world)
+    # Pixel (u, v) = (2i + 0.5, 2j + 0.5) of the full camera and (i + 0.5, j + 0.5) of the
+    # strided one are the same ray: K_full^-1 (u, v, 1) = K_half^-1 (i + 0.5, j + 0.5, 1).
+    i, j = np.meshgrid(np.arange(SIZE // 2) + 0.5, np.arange(SIZE // 2) + 0.5)
+    pix = np.stack([i.ravel(), j.ravel(), np.ones(i.size)])
+    for c in range(4):
+        ray_half = np.linalg.inv(half.K[c].astype(np.float64)) @ pix
+        ray_full = np.linalg.inv(full.K[c].astype(np.float64)) @ (pix * [[2], [2], [1]] - [[0.5], [0.5], [0]])
+        np.testing.assert_allclose(ray_half, ray_full, atol=1e-6)
+    with pytest.raises(ValueError, match="stride 5 must divide the image size 48"):
+        raycast.render(world, states[1][1], stride=5)
