@@ -1,8 +1,8 @@
 """How much of each policy stage's dynamic view is drawn: the fraction of the last clip frame's
 pixels that hit a point (depth >= 0), stage 1 (the whole cube) against stage 2 (the zoomed
 cube about the keyframe's target), over the training samples of a record_all demo dataset.
-Stage 2's camera keeps stage 1's rays (render.egocentric), so it draws only what lies in the
-zoom box: this says how little that is.
+Stage 2 draws only what lies in the zoom box, from stage 1's pose magnified about the box's
+centre (render.egocentric.digital_zoom): this says how much of its view that fills.
 
     python benchmarks/dynamic_coverage.py --data DEMOS [--config cpu_tiny] [--task push_buttons]
 """

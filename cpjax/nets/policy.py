@@ -196,11 +196,11 @@ def keypoint_features(conv: layers.Conv, encoded: jax.Array, uv: jax.Array, patc
 class DynBatch(NamedTuple):
     """A training batch's dynamic views (rendered by the train step from the samples' clips,
     augmented with them): stage 1's clip (None without the heatmap: D reads stage 2's features
-    only), stage 2's, and the true point's pixel in the dynamic camera."""
+    only), stage 2's, and the true point's pixel in stage 2's dynamic camera."""
 
     clip1: jax.Array | None  # [B, T, G, G, 4]
     clip2: jax.Array  # [B, T, G, G, 4]
-    uv: jax.Array  # [B, 2] (both stages' cameras project cube points alike, render.egocentric)
+    uv: jax.Array  # [B, 2] (stage 2's camera: stage 1's magnified about the zoom centre, egocentric.stage2_camera)
 
 
 class TrainOut(NamedTuple):
@@ -301,10 +301,9 @@ def infer(params: PolicyParams, views: Views, proprio: jax.Array, tokens: jax.Ar
         render = lambda f, centre: eg.policy_clip(f.rgb, f.depth, f.intrinsics, f.cam2world, f.virtual, eye, centre,  # noqa: E731
                                                   spec.ego, spec.glc.image_size)
         c1 = jax.vmap(lambda f: render(f, None))(frames)
-        dcam = c1.camera  # [B]: both stages' dynamic cameras project cube points alike
         if spec.heatmap:
             d1 = _dynamic_views(params, glc_params, None, c1.frames, spec, cfg.dtype)[1]
-            p1 = jax.vmap(lambda h, c, dh: _point(cams1, h, c, dh, spec.top_k))(o1.heatmap, dcam, d1.heatmap)
+            p1 = jax.vmap(lambda h, c, dh: _point(cams1, h, c, dh, spec.top_k))(o1.heatmap, c1.camera, d1.heatmap)
         else:
             p1 = jax.vmap(lambda h: _point(cams1, h))(o1.heatmap)
     cams2, views2 = jax.vmap(lambda c, p: stage2_views(c, p, cfg))(views.cloud, p1)
@@ -312,16 +311,16 @@ def infer(params: PolicyParams, views: Views, proprio: jax.Array, tokens: jax.Ar
     if spec is None:
         p2 = jax.vmap(_point)(cams2, o2.heatmap)
     else:
-        c2 = jax.vmap(render)(frames, p1)
+        c2 = jax.vmap(render)(frames, p1)  # its camera: stage 1's magnified about p1 (egocentric.stage2_camera)
         d2 = _dynamic_views(params, glc_params, None, c2.frames, spec, cfg.dtype)[1]
         if spec.heatmap:
-            p2 = jax.vmap(lambda c, h, dc, dh: _point(c, h, dc, dh, spec.top_k))(cams2, o2.heatmap, dcam, d2.heatmap)
+            p2 = jax.vmap(lambda c, h, dc, dh: _point(c, h, dc, dh, spec.top_k))(cams2, o2.heatmap, c2.camera, d2.heatmap)
         else:
             p2 = jax.vmap(_point)(cams2, o2.heatmap)
     uv2 = jax.vmap(hmlib.project_point)(cams2, p2)[0]  # [B, 3, 2]
     pooled = headlib.pool_features(o2.feats, o2.heatmap, uv2, cfg.patch)
     if spec is not None:
-        uv_d = jax.vmap(hmlib.project_point)(dcam, p2)[0][:, 0]  # [B, 2]
+        uv_d = jax.vmap(hmlib.project_point)(c2.camera, p2)[0][:, 0]  # [B, 2]
         pooled = jnp.concatenate([pooled, dynlib.pool(d2.feats, d2.heatmap, uv_d, spec.size).astype(pooled.dtype)], -1)
     h = headlib.heads(params.heads, pooled, cfg)
     bins = jnp.argmax(h.rot, -1)  # [B, 3]

@@ -28,9 +28,13 @@ published in enough detail to copy; this one is ours (README, "Differences from 
 
 Two clips a motion, one for each policy stage's cube: stage 1 renders the whole cube; stage 2
 the zoomed cube of the motion's keyframe target (RVT-2's: the cloud scaled by `zoom` about
-the target, only points inside the zoomed box kept), with the camera mapped by the same
-scaling, so it sees the same rays of a cropped scene and its depth reads in the zoomed cube's
-units. The end-effector is labelled in view at stage 2 only inside that box too.
+the target, only points inside the zoomed box kept), with the camera's position mapped by the
+same scaling (its depth reads in the zoomed cube's units) and its image magnified `zoom` times
+about the target's projection (`digital_zoom`: the same pose, the focal lengths x zoom, the
+principal point moved so the target lands on the image centre). Stage 2 thus looks at its box
+as RVT-2's stage-2 static views look at theirs, magnified about the centre; without the
+magnification the box covers a corner of stage 1's field of view (5% of the pixels,
+docs/policy.md). The end-effector is labelled in view at stage 2 only inside that box too.
 
 Frames: cube units (cloud.py) for points, cameras and depth; pixels (column, row), centres at
 integers (cameras.py).
@@ -46,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cpjax import geometry as geo
 from cpjax.render import cameras as camlib
 from cpjax.render import cloud as cl
 from cpjax.render import views as vw
@@ -167,13 +172,37 @@ def _label(cam: camlib.VirtualCamera, point: jax.Array) -> tuple[jax.Array, jax.
     return uv, camlib.visible(cam, uv, z)
 
 
+def digital_zoom(cam: camlib.VirtualCamera, point: jax.Array, zoom: float) -> camlib.VirtualCamera:
+    """`cam` magnified `zoom` times about `point`'s projection (the point, in cam's frame,
+    lands on the image centre): the same pose and so the same ray through every scene point,
+    the focal lengths x zoom and the principal point moved; unshifted if the point is not in
+    front of the camera. Stage 2's dynamic view is stage 1's seen this way about the zoom
+    centre, as RVT-2's stage-2 static views are its stage-1 views magnified about it."""
+    uv, z = camlib.project(cam, point)
+    uv = jnp.where(z > cam.near, uv, cam.centre)
+    m = jnp.float32(zoom)
+    return dataclasses.replace(cam, focal=m * cam.focal, centre=m * (cam.centre - uv) + cam.centre)
+
+
+def stage2_camera(rot_w: jax.Array, origin: jax.Array, centre: jax.Array, cfg: EgoConfig) -> camlib.VirtualCamera:
+    """Stage 2's dynamic camera in the cube frame (it projects cube points, as the policy's
+    four-view search needs): `virtual_camera(rot_w, origin)` under `digital_zoom` x cfg.zoom
+    about `centre` (cube units). It draws the same pixels as `_zoomed`'s camera does from the
+    zoomed cloud (a perspective projection is unchanged when the scene and the camera's
+    position are scaled together)."""
+    return digital_zoom(virtual_camera(rot_w, origin, cfg), centre, cfg.zoom)
+
+
 def _zoomed(cloud: cl.Cloud, rot_w: jax.Array, origin: jax.Array, centre: jax.Array, cfg: EgoConfig):
     """Stage 2's (camera, cloud) about `centre` (cube units): the cloud and the camera's
-    origin scaled by cfg.zoom about it, only the points inside the zoomed box kept."""
+    origin scaled by cfg.zoom about it, only the points inside the zoomed box kept, and the
+    camera magnified x cfg.zoom about the centre (`digital_zoom`), so the zoomed box fills
+    the view rather than a corner of stage 1's field of view."""
     z = jnp.float32(cfg.zoom)
     pts = z * (cloud.xyz - centre)
     inside = cloud.valid & jnp.all(jnp.abs(pts) <= 1.0, axis=-1)
-    return virtual_camera(rot_w, z * (origin - centre), cfg), cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside)
+    cam = digital_zoom(virtual_camera(rot_w, z * (origin - centre), cfg), jnp.zeros(3, jnp.float32), cfg.zoom)
+    return cam, cl.Cloud(jnp.where(inside[:, None], pts, 0.0), cloud.rgb, inside)
 
 
 def _draw(cam: camlib.VirtualCamera, cloud: cl.Cloud, radius: int) -> tuple[jax.Array, jax.Array]:
@@ -184,16 +213,12 @@ def _draw(cam: camlib.VirtualCamera, cloud: cl.Cloud, radius: int) -> tuple[jax.
 
 def subsample_cameras(rgb, depth, intrinsics, stride: int):
     """Every stride-th row and column of the cameras' pixels (EgoConfig.stride) as cameras of
-    their own: rgb [..., H, W, 3] and depth [..., H, W] sliced, intrinsics [..., 3, 3] with
-    the focal lengths / stride and the centre moved so that each kept pixel keeps its ray
-    (its centre, at stride i + 0.5 of the full image, is at i + 0.5 of the subsampled one:
-    c' = (c + (stride - 1) / 2) / stride). Identity for stride 1."""
+    their own: rgb [..., H, W, 3] and depth [..., H, W] sliced, intrinsics [..., 3, 3] those
+    of `geometry.strided_intrinsics` (each kept pixel keeps its ray). What the simulator casts
+    directly with `sim.record_stride` (`raycast.render(..., stride=)`). Identity for stride 1."""
     if stride == 1:
         return rgb, depth, intrinsics
-    s = np.float32(stride)
-    k = jnp.asarray(intrinsics, jnp.float32)
-    k = k.at[..., :2, :2].divide(s).at[..., :2, 2].set((k[..., :2, 2] + 0.5 * (s - 1.0)) / s)
-    return rgb[..., ::stride, ::stride, :], depth[..., ::stride, ::stride], k
+    return rgb[..., ::stride, ::stride, :], depth[..., ::stride, ::stride], geo.strided_intrinsics(intrinsics, stride)
 
 
 def ego_frames(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
@@ -247,7 +272,7 @@ class DynamicClip(NamedTuple):
     """One stage's dynamic view along a clip, as the policy's GLC reads it."""
 
     frames: jax.Array  # float32 [T, G, G, 4]: RGB in [0, 1], depth in the stage's cube units (-1: nothing hit)
-    camera: camlib.VirtualCamera  # the last frame's camera in the CUBE frame (module docstring: both stages')
+    camera: camlib.VirtualCamera  # the last frame's camera in the CUBE frame (stage 2's: `stage2_camera`)
 
 
 def to_glc_input(rgb: jax.Array, depth: jax.Array, size: int) -> jax.Array:
@@ -297,8 +322,9 @@ def policy_clips(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2wo
         return tuple(out)
 
     frames = jax.lax.map(lambda a: frame(*a), (rgb, depth, intrinsics, cam2world, virtual_c2w))
-    cam = virtual_camera(*pose(virtual_c2w[-1]), cfg)
-    return tuple(DynamicClip(f, cam) for f in frames)
+    last = pose(virtual_c2w[-1])
+    cams = [virtual_camera(*last, cfg) if c is None else stage2_camera(*last, c, cfg) for c in centres]
+    return tuple(DynamicClip(f, cam) for f, cam in zip(frames, cams))
 
 
 def policy_clip(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2world: jax.Array, virtual_c2w: jax.Array,
@@ -307,5 +333,5 @@ def policy_clip(rgb: jax.Array, depth: jax.Array, intrinsics: jax.Array, cam2wor
     return policy_clips(rgb, depth, intrinsics, cam2world, virtual_c2w, transform, (centre,), cfg, size)[0]
 
 
-__all__ = ["LOOK_SEED", "WRIST", "DynamicClip", "EgoConfig", "EgoFrame", "check_ego_config", "ego_frames", "follow_target",
-           "look_offset", "policy_clip", "policy_clips", "subsample_cameras", "to_glc_input", "video_key", "virtual_camera", "virtual_poses", "wrist_frame"]
+__all__ = ["LOOK_SEED", "WRIST", "DynamicClip", "EgoConfig", "EgoFrame", "check_ego_config", "digital_zoom", "ego_frames", "follow_target",
+           "look_offset", "policy_clip", "policy_clips", "stage2_camera", "subsample_cameras", "to_glc_input", "video_key", "virtual_camera", "virtual_poses", "wrist_frame"]

@@ -52,7 +52,7 @@ class Prepared(NamedTuple):
     kp1: kplib.Keypoints | None = None  # L_cgc's keypoints of views1 (variants with it), else None
     kp2: kplib.Keypoints | None = None  # and of views2 (train.cgc_stage2)
     dyn: policy.DynBatch | None = None  # the dynamic views (dual-stream variants), augmented with the cloud
-    dtarget: jax.Array | None = None  # [B, S_d, S_d] the dynamic view's translation target (heatmap variants)
+    dtarget: jax.Array | None = None  # [B, 2, S_d, S_d] each stage's dynamic-view translation target (heatmap variants)
 
 
 def keypoint_config(cfg) -> kplib.KeypointConfig:
@@ -99,7 +99,8 @@ def prepare_one(key: jax.Array, s: Sample, cfg, train: bool = True, frames: Clip
             c2 = clips[-1]
             duv = hmlib.project_point(c2.camera, point)[0][0]
             dyn = policy.DynBatch(clips[0].frames if spec.heatmap else None, c2.frames, duv)
-            dtarget = hmlib.heatmap_targets(c2.camera, point)[0] if spec.heatmap else None
+            if spec.heatmap:  # each stage's own camera (stage 2's magnified about its centre)
+                dtarget = jnp.stack([hmlib.heatmap_targets(c.camera, point)[0] for c in clips])
     return Prepared(inp.views.images, views2, hmlib.heatmap_targets(cams1, point), hmlib.heatmap_targets(cams2, point),
                     uv2, geo.quat_to_euler_bins(a.quat, net.rot_bins), (a.gripper_open[0] > 0.5).astype(jnp.int32),
                     (a.ignore_collision[0] > 0.5).astype(jnp.int32), inp.proprio, kp1, kp2, dyn, dtarget)
@@ -148,7 +149,7 @@ def loss_fn(params, batch: Sample, prep: Prepared, cfg, glc_params=None):
     metrics = {"trans1": trans1, **{("trans2" if k == "trans" else k): x for k, x in metrics.items()}}
     if out.dheat1 is not None:  # a stage's 3 static views' mean and its dynamic view's CE, over 4 views
         for i, dheat in ((1, out.dheat1), (2, out.dheat2)):
-            ce = jnp.mean(soft_cross_entropy(dheat.reshape(b, -1), prep.dtarget.reshape(b, -1)))
+            ce = jnp.mean(soft_cross_entropy(dheat.reshape(b, -1), prep.dtarget[:, i - 1].reshape(b, -1)))
             metrics[f"dyn{i}"] = ce
             metrics[f"trans{i}"] = (v * metrics[f"trans{i}"] + ce) / (v + 1)
         trans1 = metrics["trans1"]

@@ -131,40 +131,56 @@ def test_label_is_where_the_rendered_end_effector_is(rendered):
     assert worst <= 3.0, worst
 
 
-def test_stage_two_sees_the_same_rays_zoomed(rendered):
-    # Stage 2 scales the cloud and the camera by `zoom` about the target: every ray is the
-    # same, so the label is the same pixel, and where stage 1's winning point lies inside the
-    # zoomed box it wins stage 2 too, at zoom x its depth. Where it lies outside (cropped), a
-    # point behind it wins: deeper. Ties: keys quantise depth, (far - near) / (2^18 - 2) =
-    # 6.1e-5 units for 4 x 48 x 48 points (zbuffer.key_bits), so points that close can swap
-    # between the stages.
+def test_stage_two_is_stage_one_magnified_about_the_target(rendered):
+    # Stage 2 draws the cloud inside the zoomed box about the target, from stage 1's pose,
+    # magnified zoom x about the target's projection (egocentric.digital_zoom). Built here
+    # from this module's own stage-1 camera: focal lengths x zoom and the principal point
+    # c' = zoom (c - uv_t) + c, uv_t the target's stage-1 pixel, so the target lands on the
+    # image centre and every pixel is zoom x its offset from uv_t at stage 1. ego_frames draws
+    # in the zoomed cube's frame (cloud and camera position scaled by zoom about the target:
+    # the same projection, depth x zoom); this camera draws the cropped cloud in the cube
+    # frame, with near / far / zoom so that the same points are in range. Pixels whose
+    # projections round differently in the two frames, and z-buffer ties (keys quantise depth
+    # in (far - near) / (2^18 - 2) steps, zbuffer.key_bits), may differ.
     ib, db = zbuffer.key_bits(4 * 48 * 48)
     quantum = (camlib.DYN_FAR * CFG.zoom - camlib.DYN_NEAR) / ((1 << db) - 2)
     tol = (CFG.zoom + 1) * quantum + 1e-5
-    same = other = 0
+    z = np.float32(CFG.zoom)
+    frames = agree = hits = close = 0
     for r in rendered:
-        ego = r["ego"]
-        ee = np.asarray(cl.normalise(jnp.asarray(r["ep"]["ee_pos"])))
-        c = np.asarray(cl.normalise(jnp.asarray(r["ep"]["target"])))
-        both = ego.visible[:, 0] & ego.visible[:, 1]
-        assert both.sum() >= 10
-        np.testing.assert_allclose(ego.uv[both, 1], ego.uv[both, 0], atol=1e-3)
-        # Stage 2's label is in view only where the TCP is in the zoomed box about the target.
-        in_box = np.all(np.abs(CFG.zoom * (ee - c)) <= 1.0, axis=-1)
-        np.testing.assert_array_equal(ego.visible[:, 1], ego.visible[:, 0] & in_box)
-        d1, d2 = ego.depth[:, 0], ego.depth[:, 1]
-        hit1, hit2 = d1 != zbuffer.BG_DEPTH, d2 != zbuffer.BG_DEPTH
-        assert not np.any(hit2 & ~hit1)  # stage 2 draws a subset of stage 1's points
-        p1 = r["img"][..., :3]
-        inside = hit1 & np.all(np.abs(CFG.zoom * (p1 - c[:, None, None])) <= 1.0, axis=-1)
-        np.testing.assert_array_equal(hit2[inside], True)
-        np.testing.assert_allclose(d2[inside], CFG.zoom * d1[inside], rtol=0, atol=tol)
-        cropped = hit1 & hit2 & ~inside
-        assert np.all(d2[cropped] >= CFG.zoom * d1[cropped] - tol)
-        same += int(inside.sum())
-        other += int(cropped.sum())
-    # Most pixels drawn in both show the same point (measured: 56-58% within 1e-3 relative).
-    assert same > other > 0
+        ego, ep = r["ego"], r["ep"]
+        ee = np.asarray(cl.normalise(jnp.asarray(ep["ee_pos"])))
+        c = np.asarray(cl.normalise(jnp.asarray(ep["target"])))
+        for i in range(len(ee)):
+            cam1 = _stage1_camera(r["vp"][i])
+            uv_t, z_t = (np.asarray(x) for x in camlib.project(cam1, jnp.asarray(c[i])))
+            if z_t <= camlib.DYN_NEAR:
+                continue
+            cam2 = dataclasses.replace(cam1, focal=z * cam1.focal, centre=z * (cam1.centre - uv_t) + cam1.centre,
+                                       near=jnp.float32(camlib.DYN_NEAR / CFG.zoom), far=jnp.float32(camlib.DYN_FAR))
+            np.testing.assert_allclose(camlib.project(cam2, jnp.asarray(c[i]))[0], cam1.centre, atol=1e-3)
+            # The label: zoom x its stage-1 offset from the target's pixel, in view only inside the box.
+            uv_e, z_e = camlib.project(cam2, jnp.asarray(ee[i]))
+            if z_e > camlib.DYN_NEAR:
+                np.testing.assert_allclose(ego.uv[i, 1], z * (ego.uv[i, 0] - uv_t) + np.asarray(cam1.centre),
+                                           rtol=1e-4, atol=1e-2)
+            in_box = bool(np.all(np.abs(z * (ee[i] - c[i])) <= 1.0))
+            assert bool(ego.visible[i, 1]) == (in_box and bool(camlib.visible(cam2, uv_e, z_e)))
+            # The render: the same cropped cloud's points win, at zoom x their cube depth.
+            cloud = cl.to_cube(cl.fuse(ep["rgb"][i], ep["depth"][i], ep["intrinsics"][i], ep["cam2world"][i]))
+            inside = cloud.valid & jnp.all(jnp.abs(z * (cloud.xyz - c[i])) <= 1.0, axis=-1)
+            img = np.asarray(vw.render_views(cam2, cloud.xyz, cloud.rgb, inside, radius=CFG.radius).images[0])
+            hit_ref, d2 = img[..., 6] != zbuffer.BG_DEPTH, ego.depth[i, 1]
+            hit2 = d2 != zbuffer.BG_DEPTH
+            frames += 1
+            agree += int(np.sum(hit_ref == hit2))
+            both = hit_ref & hit2
+            hits += int(both.sum())
+            close += int(np.sum(np.abs(d2[both] - z * img[..., 6][both]) <= tol))
+    size = CFG.size * CFG.size
+    assert frames >= 10 and hits > 0
+    assert agree >= 0.99 * frames * size, agree / (frames * size)
+    assert close >= 0.99 * hits, close / hits  # measured on these demos: every pixel, both
 
 
 def _rot(rng):

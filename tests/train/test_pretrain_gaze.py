@@ -1,8 +1,8 @@
 """`python -m cpjax.train.pretrain_gaze` end to end on a tiny setting: push_buttons' expert, 2 + 1
 demos with every camera recorded (32 x 32), 32 x 32 egocentric videos resized to cpu_tiny GLC's
-64, 12 LAMB steps of 2 clips. The module runs it once (demos, videos, training, the error
+64, 24 LAMB steps of 2 clips. The module runs it once (demos, videos, training, the error
 table) and the tests read that run: the report's table, the loss falling on real clips, the
-checkpoint at step 6 resumed to the same step 12 bit for bit, and the one-line refusals.
+checkpoint at step 12 resumed to the same step 24 bit for bit, and the one-line refusals.
 """
 
 import contextlib
@@ -19,7 +19,7 @@ from cpjax.train import pretrain_gaze as pg
 from cpjax.train import videos as vid
 
 TASK = "push_buttons"
-STEPS, HALF = 12, 6
+STEPS, HALF = 24, 12
 SETS = [f"tasks={TASK}", "episodes=2", "val_episodes=1", "sim.batch=3", "sim.scene.image_size=32", "ego.size=32",
         "gaze.batch=2", f"gaze.steps={STEPS}", "gaze.warmup=2", "log_every=1", f"ckpt_every={HALF}", "eval_batch=4"]
 
@@ -83,9 +83,11 @@ def test_loss_falls_on_real_clips(run):
     assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
     loss = np.array([r["loss"] for r in rows])
     assert np.all(np.isfinite(loss))
-    # Batches of 2 clips make single steps noisy (measured: 2.82 2.78 2.75 2.61 at the start,
-    # 1.27 2.08 1.89 2.67 at the end), so the first and last four steps' means are compared.
-    assert loss[-4:].mean() < 0.85 * loss[:4].mean(), loss
+    # Batches of 2 clips make single steps noisy (measured: 2.79 2.82 2.79 2.68 at the start,
+    # 2.25 2.58 1.91 2.26 at the end), so the first and last four steps' means are compared
+    # (measured: 0.81 of the start). Stage 2's magnified clips (render.egocentric.digital_zoom)
+    # show the hand only near the target, so it takes more steps to fall than stage 1 alone.
+    assert loss[-4:].mean() < 0.9 * loss[:4].mean(), loss
 
 
 def test_resume_gives_the_same_steps_bit_for_bit(run, tmp_path):
