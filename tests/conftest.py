@@ -32,6 +32,25 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda it: rank.get(it.nodeid.split("::")[0], len(FIRST)))
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+    """After each module, drop every in-memory compiled program (JAX's caches, the
+    evaluation's and demo generation's `_PROGRAMS`): XLA's CPU backend maps each program's kernels into memory
+    mappings of its own (cpjax/_compile.py), and a worker that keeps every module's programs
+    for the whole session passes Linux's 65,530 (vm.max_map_count): XLA then aborts the worker
+    ("Unable to allocate section memory"). A later module that needs a program again loads it
+    from the persistent compilation cache."""
+    yield
+    import jax
+
+    from cpjax.sim import generate
+    from cpjax.train import evaluate
+
+    evaluate._PROGRAMS.clear()
+    generate._PROGRAMS.clear()
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def record_all_demos(tmp_path_factory):
     """The root of a dataset of two push_buttons demos (seed 0) recorded with every camera

@@ -167,20 +167,22 @@ def test_each_variants_step_compiles_once_and_only_c_updates_glc(demos, frozen, 
 
 
 def test_variant_d_computes_no_heatmap(demos, frozen, monkeypatch):
-    """D reads GLC's encoder only: its forward pass runs with GLC's decoder (the saliency,
+    """D reads GLC's encoder only: its forward pass traces with GLC's decoder (the saliency,
     H_4's source) made to fail, has no heat conv and gives no dynamic heatmap, while E's
-    needs the decoder."""
+    needs the decoder. Traced abstractly (jax.eval_shape): what runs is decided at trace time,
+    and nothing need compile."""
     outs = {}
     for v in ("D", "E"):
         cfg = dual_config(v)
         samples, _, frames = data.load_training(demos, cfg, VOCAB)
         b = jax.tree.map(lambda x: x[:2], samples)
         clips = jax.tree.map(lambda x: x[b.clip], frames)
-        prep = jax.vmap(lambda k, s, f: prepare_one(k, s, cfg, frames=f))(jax.random.split(jax.random.PRNGKey(0), 2), b, clips)
-        params = init_state(cfg, frozen).params
-        fwd = lambda: policy.forward_train(params, prep.views1, prep.views2, prep.proprio, b.tokens, b.token_mask,  # noqa: E731
-                                           prep.uv2, prep.rot_bins, cfg.net, dyn=prep.dyn, glc_params=frozen,
-                                           spec=gaze_presets.dynamic_spec(cfg))
+        prep = jax.eval_shape(jax.vmap(lambda k, s, f: prepare_one(k, s, cfg, frames=f)),
+                              jax.random.split(jax.random.PRNGKey(0), 2), b, clips)
+        params = jax.eval_shape(lambda: init_state(cfg, frozen).params)
+        fwd = lambda: jax.eval_shape(lambda p, pr: policy.forward_train(  # noqa: E731
+            p, pr.views1, pr.views2, pr.proprio, b.tokens, b.token_mask, pr.uv2, pr.rot_bins, cfg.net, dyn=pr.dyn,
+            glc_params=frozen, spec=gaze_presets.dynamic_spec(cfg)), params, prep)
         with monkeypatch.context() as mp:
             mp.setattr(glclib, "decoder_plan", lambda c: (_ for _ in ()).throw(AssertionError("decoder ran")))
             if v == "D":
