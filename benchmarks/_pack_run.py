@@ -11,7 +11,11 @@ from pathlib import Path
 
 
 def pack(run: Path) -> dict:
-    out = {f.stem: json.loads(f.read_text()) for f in sorted(run.glob("*.json"))}
+    """Every non-empty *.json of the run by name (an empty one, a step that timed out before
+    writing, e.g. retrieval.json, is listed under "empty"), and metrics.jsonl's lines."""
+    files = sorted(run.glob("*.json"))
+    out = {f.stem: json.loads(f.read_text()) for f in files if f.read_text().strip()}
+    out["empty"] = [f.name for f in files if not f.read_text().strip()]
     metrics = run / "metrics.jsonl"
     out["metrics"] = [json.loads(x) for x in metrics.read_text().splitlines() if x.strip()] if metrics.exists() else []
     return out

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     out = {}
     for task in get_tasks(a.tasks):
         rows, skipped = perturb.table_settings(task)
-        world = task.world()
+        world = perturb.world(task)  # with the distractor slots
         keys, variations = episode_keys(a.seed, task, 0, a.episodes)
         n = len(rows)
         strengths = np.repeat(np.stack([s for _, s in rows]), a.episodes, axis=0)

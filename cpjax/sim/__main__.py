@@ -9,6 +9,8 @@
   render ... --perturb FACTOR[,FACTOR]        the same under COLOSSEUM's factors (cpjax.sim.perturb);
   render ... --perturb each                   perturb.png: a row unperturbed, one a factor that applies, one all
   video --task T --seed S --out F.mp4         an expert rollout, front and wrist side by side
+  video ... --displace target|base            the same with an object moved mid-motion (cpjax.sim.displace),
+                                              the expert re-planning from the true state
 
 Bad input (unknown task, variation out of range, malformed config value, an output that
 exists without --overwrite or cannot be written) prints one line and exits with code 2,
@@ -33,8 +35,8 @@ from cpjax import config as cfgmod
 from cpjax.errors import BadInput
 from cpjax.progress import Progress
 from cpjax.schema import CAMERA_NAMES
-from cpjax.sim import dataset, generate, media, perturb, raycast, rollout
-from cpjax.sim.tasks import TASKS, get_task, get_tasks, vocabulary
+from cpjax.sim import dataset, displace, generate, media, perturb, raycast, rollout
+from cpjax.sim.tasks import REAL_TASKS, TASKS, get_task, get_tasks, vocabulary
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -65,12 +67,18 @@ def _parser() -> argparse.ArgumentParser:
                        help=f"sample the scene under these factors ({', '.join(perturb.FACTOR_NAMES)}, {perturb.ALL})"
                             + ("; 'each' renders a row unperturbed, one a factor that applies and one all (a contact sheet)"
                                if name == "render" else ""))
+        if name == "video":
+            r.add_argument("--displace", default=None, metavar="|".join(displace.SETTINGS),
+                           help="move an object mid-motion (cpjax.sim.displace); the expert re-plans from the true state")
     return p
 
 
 def cmd_tasks(_args) -> int:
     for t in TASKS.values():
         print(f"{t.name:32s} {t.n_variations:3d} variations   \"{t.template}\"")
+    for t in REAL_TASKS.values():  # the paper's real-world tasks, simulated (not in "all")
+        moved = f"   displace: {', '.join(t.displaceable)}" if t.displaceable else ""
+        print(f"{t.name:32s} {t.n_variations:3d} variations   \"{t.template}\"   (the paper's real-world task){moved}")
     return 0
 
 
@@ -121,6 +129,7 @@ def cmd_generate(args) -> int:
     return 0
 
 
+REPLAN_STEPS = 10  # video --displace: keyframes the re-planning expert may take
 EACH = "each"  # render --perturb each: the contact sheet of every factor that applies
 
 
@@ -147,9 +156,10 @@ def perturb_sheet(world, task, st, seed: int):
 
     @jax.jit
     def frames(d, ep, strengths):  # one program for every row: the strengths are its input
-        ep = perturb.apply(world, task, ep, key, strengths)
-        d = mjx.camlight(rollout.env_model(world, ep), d)  # the cameras a setting moved
-        return raycast.render(world, d, ep.geom_rgba, look=rollout.look(ep)).rgb
+        ep = perturb.apply(world, task, ep, key, strengths, d.qpos)
+        m = rollout.env_model(world, ep)
+        d = mjx.camlight(m, mjx.kinematics(m, d))  # the cameras a setting moved, the distractors it placed
+        return raycast.render(world, d, ep.geom_rgba, look=rollout.look(ep), geom_size=rollout.geom_size(ep)).rgb
 
     settings, skipped = perturb.table_settings(task)
     rows = [("unperturbed" if name == "none" else name, np.asarray(frames(st.d, st.ep, s))) for name, s in settings]
@@ -161,7 +171,7 @@ def cmd_render(args) -> int:
     cfgmod.check_scene(task, args.seed, args.variation)
     setting = _scene_setting(task, args)
     out = cli.check_out(args.out, args.overwrite)
-    world, st, variation = rollout.sample_episode(task, args.seed, args.variation, setting)
+    world, st, variation = rollout.sample_episode(task, args.seed, args.variation, setting, perturbable=args.perturb == EACH)
     if args.perturb == EACH:
         rows, skipped = perturb_sheet(world, task, st, args.seed)
         sheet = np.concatenate([media.contact_sheet(rgb, names=[f"{label}: {n}" for n in CAMERA_NAMES]) for label, rgb in rows])
@@ -173,7 +183,8 @@ def cmd_render(args) -> int:
         print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
                           "rows": [label for label, _ in rows], "not_applied": skipped}))
         return 0
-    fr = jax.jit(lambda d, ep: raycast.render(world, d, ep.geom_rgba, shadows=args.shadows, look=rollout.look(ep)))(st.d, st.ep)
+    fr = jax.jit(lambda d, ep: raycast.render(world, d, ep.geom_rgba, shadows=args.shadows, look=rollout.look(ep),
+                                              geom_size=rollout.geom_size(ep)))(st.d, st.ep)
     fr = jax.tree.map(np.asarray, fr)
     with io.atomic_dir(out) as tmp:
         media.write_png(tmp / "cameras.png", media.contact_sheet(fr.rgb, fr.depth, names=CAMERA_NAMES))
@@ -204,14 +215,17 @@ def cmd_video(args) -> int:
     if out.suffix.lower() != ".mp4":
         raise BadInput(f"--out must name an .mp4 file, got {str(out)!r}")
     setting = _scene_setting(task, args)
+    if args.displace is not None:
+        displace.check(task, args.displace)
     cli.check_out(out, args.overwrite)
-    world, st, variation = rollout.sample_episode(task, args.seed, args.variation, setting)
-    frames, success = rollout.video_frames(world, task, st, shadows=args.shadows)
+    world, st, variation = rollout.sample_episode(task, args.seed, args.variation, setting, args.displace)
+    frames, success = rollout.video_frames(world, task, st, shadows=args.shadows,
+                                           max_steps=None if args.displace is None else REPLAN_STEPS)
     with io.atomic_file(out) as tmp:
         media.write_mp4(tmp, np.concatenate([frames[:, 0], frames[:, 1]], axis=2), fps=20)
     print(json.dumps({"out": str(out), "task": task.name, "seed": args.seed, "variation": variation,
                       "instruction": task.instruction(variation), "frames": int(frames.shape[0]),
-                      "expert_success": bool(success)}))
+                      "displace": args.displace, "expert_success": bool(success)}))
     return 0
 
 

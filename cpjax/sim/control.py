@@ -100,7 +100,8 @@ def _run_steps(d, body, n_steps, cfg, observe):
 
 def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = None,
             cfg: ControlConfig = ControlConfig(),
-            observe: Callable[[mjx.Data], object] | None = None):
+            observe: Callable[[mjx.Data], object] | None = None,
+            disturb: Callable[[mjx.Data, jax.Array], mjx.Data] | None = None):
     """Move to one keypose and apply its gripper command. Returns (d, ExecInfo).
 
     keypose: (9,) = translation (3), quaternion wxyz (4), gripper_open (1), ignore_collision (1).
@@ -109,6 +110,8 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
     becomes NaN. `observe(d)` (optional) is called every cfg.record_every substeps and its
     outputs are stacked in info.frames (e.g. wrist-camera frames along the motion).
     `rb` defaults to robot_of(m); pass it to skip the name look-ups when tracing.
+    `disturb(d, k)` (optional) is applied before every substep k: what moves the world while
+    the arm moves (`cpjax.sim.displace`); None leaves the program as it was.
     """
     rb = robot_of(m) if rb is None else rb
     finite = jnp.all(jnp.isfinite(keypose))
@@ -163,6 +166,8 @@ def execute(m: mjx.Model, d: mjx.Data, keypose: jax.Array, rb: Robot | None = No
         return jax.lax.cond(new_grasp != holding, lambda d: set_grasp(d, rb, new_grasp), lambda d: d, d)
 
     def body(d, k):
+        if disturb is not None:
+            d = disturb(d, k)
         d = jax.lax.cond(k == t_arm, regrasp, lambda d: d, d)
         d = d.replace(ctrl=jnp.where(k < t_arm, path(k), ctrl_grip))
         return physics_step(m, d, rb)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cpjax._compile import compile_missing, program_groups
-from cpjax.sim import rollout
+from cpjax.sim import perturb, rollout
 from cpjax.sim.tasks.base import Task
 
 
@@ -67,7 +67,8 @@ def _demo_lowerers(tasks: Sequence[Task], sim, b: int, setting=None) -> dict:
     demo program (setting: a `cpjax.sim.perturb.Setting` the demos run under, or None)."""
     def lower(task):
         keys, variations = episode_keys(0, task, 0, b)
-        return rollout.demo_fn(task.world(sim.scene), task, sim, setting).lower(keys, variations)
+        world = task.world(sim.scene) if setting is None else perturb.world(task, sim.scene)
+        return rollout.demo_fn(world, task, sim, setting).lower(keys, variations)
 
     return {_key(t, sim, b, setting): functools.partial(lower, t) for t in tasks}
 

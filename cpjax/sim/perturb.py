@@ -30,7 +30,10 @@ world-frame rotation vector where COLOSSEUM adds the offsets to CoppeliaSim's Eu
 same to first order); friction is MuJoCo's sliding coefficient, which MuJoCo combines by the
 larger of two geoms' (Bullet multiplies), so the table's contact surface takes the drawn value
 as well (every other object's coefficient is 1, at or above the range, and keeps its contacts).
-Object size and distractor objects are not built yet (`UNBUILT`).
+Distractors are seen, not touched (COLOSSEUM spawns free objects from its library): boxes and
+upright capsules of random sizes and palette colours in parked slots of the world (`world`,
+scene.DISTRACTOR) without contacts, so physics is the unperturbed one.
+Object size is not built yet (`UNBUILT`).
 """
 
 from __future__ import annotations
@@ -52,10 +55,11 @@ PERTURB_SALT = 0x70E7  # fold_in of the episode's key: the perturbation's draws,
 
 # Which factors exist, in COLOSSEUM's json order (colosseum/assets/json/<task>.json, settings
 # 2-17 less its RLBench-variation settings 13 and 15). The index of a factor is its key's fold_in.
+# "distractor" (COLOSSEUM's setting 11) came last, after the others' keys were fixed.
 FACTOR_NAMES = ("mo_colour", "ro_colour", "mo_texture", "ro_texture", "light_colour", "table_colour", "table_texture",
-                "background_texture", "camera_pose", "friction", "mass")
+                "background_texture", "camera_pose", "friction", "mass", "distractor")
 ALL = "all"  # every factor that applies to the task, at once (COLOSSEUM's setting 1, "all_mixed")
-UNBUILT = ("mo_size", "ro_size", "distractor")  # COLOSSEUM's settings 6, 7 and 11
+UNBUILT = ("mo_size", "ro_size")  # COLOSSEUM's settings 6 and 7
 
 # COLOSSEUM's ranges.
 LIGHT_RGB = (0.0, 0.5)  # light_color: color_range [[0, 0, 0], [0.5, 0.5, 0.5]], one colour for all lights (color_same)
@@ -71,6 +75,22 @@ TEXTURE_DARK = (0.3, 0.8)
 TABLE_GEOM = "table"  # the visible table top (scene.py)
 TABLE_CONTACT = "table_contact"  # the plane objects rest on
 WALLS = ("wall_back", "wall_front", "wall_left", "wall_right")  # background_texture: one texture on all four
+# distractor_object: num_objects a task (its yaml; insert_onto_square_peg has two spawn
+# boundaries of 2 each, stack_cups one object); 2, the usual count, for tasks COLOSSEUM lacks.
+DISTRACTORS = {"reach_and_drag": 2, "place_wine_at_rack_location": 2, "stack_cups": 1, "insert_onto_square_peg": 4,
+               "slide_block_to_color_target": 2}
+DEFAULT_DISTRACTORS = 2
+# Ours (COLOSSEUM spawns models from its object library): each distractor's half sizes (m), a
+# box's x and y from BOX_HALF_XY and z from BOX_HALF_Z, a capsule's radius and half length;
+# placed uniformly over base.WORKSPACE (the tasks' object region; COLOSSEUM's spawn_boundary0
+# is the task's), DISTRACTOR_CLEAR from every object's bounding sphere and from each other,
+# the first clear one of DISTRACTOR_TRIES candidates (none clear: it stays parked).
+BOX_HALF_XY = (0.02, 0.045)
+BOX_HALF_Z = (0.02, 0.06)
+CAPSULE_R = (0.02, 0.035)
+CAPSULE_HALF = (0.015, 0.05)
+DISTRACTOR_CLEAR = 0.02
+DISTRACTOR_TRIES = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +144,7 @@ class SceneFields(NamedTuple):
     geom_friction: jax.Array  # (ngeom, 3)
     body_mass: jax.Array  # (nbody,)
     body_inertia: jax.Array  # (nbody, 3)
+    geom_size: jax.Array  # (ngeom, 3): the distractors' drawn sizes (physics and render)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,7 +173,28 @@ NONE = np.zeros(len(FACTOR_NAMES), np.float32)  # no factor: the unperturbed epi
 def default_fields(world: scene.World) -> SceneFields:
     """The world's own values: an episode with these renders and simulates as one without."""
     m = world.mjx_model
-    return SceneFields(raycast.default_look(world), m.cam_pos, m.cam_quat, m.geom_friction, m.body_mass, m.body_inertia)
+    return SceneFields(raycast.default_look(world), m.cam_pos, m.cam_quat, m.geom_friction, m.body_mass, m.body_inertia,
+                       m.geom_size)
+
+
+def n_distractors(task: base.Task) -> int:
+    """The distractor objects COLOSSEUM spawns for `task` (DISTRACTORS)."""
+    return DISTRACTORS.get(task.name, DEFAULT_DISTRACTORS)
+
+
+def world(task: base.Task, cfg: scene.SceneConfig = scene.SceneConfig()) -> scene.World:
+    """The world the evaluation settings run in: the task's, with its distractor slots parked
+    (where no setting places them it renders and simulates as the task's own world: a test
+    checks frames and physics bit for bit)."""
+    return task.world(cfg, distractors=n_distractors(task))
+
+
+def distractor_slots(world: scene.World) -> list[tuple[int, int, str]]:
+    """(body id, geom id, kind) of each distractor slot the world has, in slot order."""
+    out = []
+    while (b := world.body(f"{scene.DISTRACTOR}{len(out)}")) >= 0:
+        out.append((b, world.geom(f"{scene.DISTRACTOR}{len(out)}_g"), scene.distractor_type(len(out))))
+    return out
 
 
 # --- which geoms a role names ----------------------------------------------------------------
@@ -185,7 +227,7 @@ def why_not(task: base.Task, factor: str) -> str | None:
         return "not built yet"
     if factor not in FACTOR_NAMES:
         raise BadInput(f"unknown perturbation factor {factor!r}; factors: {', '.join(FACTOR_NAMES + (ALL,))}")
-    if factor in ("light_colour", "table_colour", "table_texture", "background_texture", "camera_pose"):
+    if factor in ("light_colour", "table_colour", "table_texture", "background_texture", "camera_pose", "distractor"):
         return None
     objs = TASK_OBJECTS.get(task.name)
     if objs is None:
@@ -347,13 +389,70 @@ def mass(world, task, ep, key, s):
                                         body_inertia=f.body_inertia.at[ids].multiply(scale[:, None])))
 
 
+def _occupied(world: scene.World, ep, qpos) -> tuple[jax.Array, np.ndarray]:
+    """Where the task's objects are at reset: (xy (G, 2), bounding radius (G,)) of every geom
+    of a body outside the world body, the robot and the distractor slots (planes left out)."""
+    from mujoco import mjx
+
+    mm = world.mj_model
+    robot_root = mm.body_rootid[world.hand_body]
+    slots = {b for b, _, _ in distractor_slots(world)}
+    ids = np.asarray([g for g in range(mm.ngeom) if mm.geom_bodyid[g] != 0 and mm.body_rootid[mm.geom_bodyid[g]] != robot_root
+                      and mm.geom_bodyid[g] not in slots and mm.geom_type[g] != 0], np.int32)  # 0: mjGEOM_PLANE
+    m = world.mjx_model.replace(body_pos=ep.body_pos)
+    d = mjx.kinematics(m, mjx.make_data(world.mjx_model, impl="jax").replace(qpos=qpos))
+    return d.geom_xpos[ids, :2], mm.geom_rbound[ids].astype(np.float32)
+
+
+def distractor(world, task, ep, key, s, qpos):
+    """COLOSSEUM's distractor_object: each of the task's distractors (its world's slots) with
+    probability s placed on the table clear of every object, with a drawn size and colour."""
+    slots = distractor_slots(world)
+    if len(slots) < n_distractors(task):
+        raise ValueError(f"this world has {len(slots)} distractor slots, task {task.name} needs {n_distractors(task)}: "
+                         "build it with cpjax.sim.perturb.world")
+    xy_obj, r_obj = _occupied(world, ep, qpos)
+    (x0, x1), (y0, y1) = base.WORKSPACE
+    f = ep.scene
+    body_pos, rgba, size = ep.body_pos, ep.geom_rgba, f.geom_size
+    placed_xy, placed_r = [], []
+    for i, (b, g, kind) in enumerate(slots[:n_distractors(task)]):
+        k_on, k_xy, k_size, k_col = jax.random.split(jax.random.fold_in(key, i), 4)
+        u = jax.random.uniform(k_size, (3,))
+        if kind == "box":
+            half = jnp.array([_mix(BOX_HALF_XY[0], BOX_HALF_XY[1], u[0]), _mix(BOX_HALF_XY[0], BOX_HALF_XY[1], u[1]),
+                              _mix(BOX_HALF_Z[0], BOX_HALF_Z[1], u[2])])
+            new_size, radius, z = half, jnp.hypot(half[0], half[1]), half[2]
+        else:
+            r, hl = _mix(CAPSULE_R[0], CAPSULE_R[1], u[0]), _mix(CAPSULE_HALF[0], CAPSULE_HALF[1], u[1])
+            new_size, radius, z = jnp.array([r, hl, 0.0]), r, r + hl
+        cand = jax.random.uniform(k_xy, (DISTRACTOR_TRIES, 2), minval=jnp.array([x0, y0]), maxval=jnp.array([x1, y1]))
+        xy_all = jnp.concatenate([xy_obj, *[p[None] for p in placed_xy]])  # the objects, then the distractors placed
+        r_all = jnp.concatenate([jnp.asarray(r_obj), *[q[None] for q in placed_r]])
+        gap = jnp.linalg.norm(cand[:, None] - xy_all[None], axis=-1) - r_all[None] - radius  # [tries, G]
+        clear = jnp.all(gap > DISTRACTOR_CLEAR, axis=1)
+        xy = cand[jnp.argmax(clear)]
+        on = (jax.random.uniform(k_on) < s) & jnp.any(clear)
+        colour = jnp.asarray(base.COLOUR_RGBA)[jax.random.randint(k_col, (), 0, len(base.PALETTE))]
+        body_pos = body_pos.at[b].set(jnp.where(on, jnp.array([xy[0], xy[1], scene.TABLE_Z + z]), body_pos[b]))
+        size = size.at[g].set(jnp.where(on, new_size, size[g]))
+        rgba = rgba.at[g].set(jnp.where(on, colour, rgba[g]))
+        # a parked slot blocks nothing: its footprint is moved far off the table
+        placed_xy.append(jnp.where(on, xy, jnp.array([10.0, 10.0])))
+        placed_r.append(jnp.where(on, radius, 0.0))
+    return ep._replace(body_pos=body_pos, geom_rgba=rgba, scene=f._replace(geom_size=size))
+
+
 FACTORS = {n: globals()[n] for n in FACTOR_NAMES}
 
 
-def apply(world: scene.World, task: base.Task, ep: base.Episode, key: jax.Array, strengths: jax.Array) -> base.Episode:
+def apply(world: scene.World, task: base.Task, ep: base.Episode, key: jax.Array, strengths: jax.Array,
+          qpos: jax.Array | None = None) -> base.Episode:
     """`ep` under the factors' `strengths` (float32 [len(FACTOR_NAMES)], traced: one program
     serves every setting; `Setting.strengths` makes them). One environment; key: the
-    episode's perturbation key. The factors that apply to the task run in FACTOR_NAMES order,
+    episode's perturbation key; qpos: the episode's initial configuration (where the objects
+    are, which distractors keep clear of; default the world's home). world: `world(task)`'s,
+    with the distractor slots. The factors that apply to the task run in FACTOR_NAMES order,
     each from fold_in(key, its index) at its strength (0: it returns its input exactly); the
     others are not traced."""
     strengths = jnp.asarray(strengths, jnp.float32)
@@ -361,11 +460,14 @@ def apply(world: scene.World, task: base.Task, ep: base.Episode, key: jax.Array,
         raise ValueError(f"strengths must be [{len(FACTOR_NAMES)}] (one a factor of FACTOR_NAMES), got {strengths.shape}")
     if ep.scene is None:
         ep = ep._replace(scene=default_fields(world))
+    qpos = jnp.asarray(world.home_qpos) if qpos is None else qpos
     for i, name in enumerate(FACTOR_NAMES):
         if why_not(task, name) is None:
-            ep = FACTORS[name](world, task, ep, jax.random.fold_in(key, i), strengths[i])
+            extra = (qpos,) if name == "distractor" else ()
+            ep = FACTORS[name](world, task, ep, jax.random.fold_in(key, i), strengths[i], *extra)
     return ep
 
 
-__all__ = ["ALL", "FACTOR_NAMES", "NONE", "Objects", "PERTURB_SALT", "SceneFields", "Setting", "TASK_OBJECTS", "UNBUILT", "apply",
-           "default_fields", "factors_of", "parse", "table_settings", "why_not"]
+__all__ = ["ALL", "DISTRACTORS", "FACTOR_NAMES", "NONE", "Objects", "PERTURB_SALT", "SceneFields", "Setting", "TASK_OBJECTS", "UNBUILT",
+           "apply", "default_fields", "distractor_slots", "factors_of", "n_distractors", "parse", "table_settings", "why_not",
+           "world"]

@@ -28,7 +28,7 @@ from mujoco import mjx
 
 from cpjax.errors import BadInput
 from cpjax.schema import CAMERA_NAMES, Observation, Proprio, pack_proprio
-from cpjax.sim import control, grasp, perturb, raycast, robot, scene
+from cpjax.sim import control, displace as displacelib, grasp, perturb, raycast, robot, scene
 from cpjax.sim.config import SimConfig
 from cpjax.sim.tasks import base
 
@@ -72,7 +72,7 @@ def env_model(world: scene.World, ep: base.Episode) -> mjx.Model:
     if f is None:
         return m
     return m.replace(cam_pos=f.cam_pos, cam_quat=f.cam_quat, geom_friction=f.geom_friction, body_mass=f.body_mass,
-                     body_inertia=f.body_inertia)
+                     body_inertia=f.body_inertia, geom_size=f.geom_size)
 
 
 def look(ep: base.Episode) -> raycast.Look | None:
@@ -80,15 +80,25 @@ def look(ep: base.Episode) -> raycast.Look | None:
     return None if ep.scene is None else ep.scene.look
 
 
+def geom_size(ep: base.Episode) -> jax.Array | None:
+    """The render's geom sizes of an episode: its setting's (distractors), or None (the model's)."""
+    return None if ep.scene is None else ep.scene.geom_size
+
+
 def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array,
-          strengths: jax.Array | None = None) -> EnvState:
+          strengths: jax.Array | None = None, displace: jax.Array | None = None) -> EnvState:
     """Sample an episode and settle it: arm at home, gripper open, objects placed. strengths:
     COLOSSEUM's factors' (`cpjax.sim.perturb`, float32 [len(FACTOR_NAMES)], e.g.
     `Setting.strengths(task)`), drawn from fold_in(key, PERTURB_SALT) after the task's own
-    sampling, which they leave as it is; None: no factor, and none traced."""
+    sampling, which they leave as it is; None: no factor, and none traced. displace: the
+    episode's mid-motion displacement (`cpjax.sim.displace`, an int32 setting code, drawn from
+    fold_in(key, DISPLACE_SALT)); None: none, and none traced."""
     qpos, ep = task.sample(world, key, variation)
     if strengths is not None:
-        ep = perturb.apply(world, task, ep, jax.random.fold_in(key, perturb.PERTURB_SALT), strengths)
+        ep = perturb.apply(world, task, ep, jax.random.fold_in(key, perturb.PERTURB_SALT), strengths, qpos)
+    if displace is not None:
+        ep = ep._replace(displace=displacelib.sample(world, task, jax.random.fold_in(key, displacelib.DISPLACE_SALT),
+                                                     displace, qpos))
     m = env_model(world, ep)
     d = mjx.make_data(world.mjx_model, impl="jax")
     ctrl = jnp.zeros(world.mj_model.nu).at[:7].set(qpos[world.arm_qadr]).at[7:9].set(qpos[world.finger_qadr])
@@ -110,7 +120,7 @@ def observe(world: scene.World, st: EnvState, cfg: SimConfig) -> Observation:
     d = st.d
     proprio = _proprio(world, d, st.k)
     if cfg.render:
-        fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows, look=look(st.ep))
+        fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows, look=look(st.ep), geom_size=geom_size(st.ep))
         return Observation(fr.rgb, fr.depth, fr.K, fr.cam2world, proprio)
     k, c2w = raycast.camera_poses(world, d)
     s = world.cfg.image_size
@@ -132,9 +142,10 @@ def _motion_observer(world: scene.World, st: EnvState, rb: robot.Robot, cfg: Sim
     def obs(d):
         d = mjx.camlight(m, mjx.kinematics(m, d))
         if cfg.record_all:
-            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows, stride=cfg.record_stride, look=look(st.ep))
+            fr = raycast.render(world, d, st.ep.geom_rgba, shadows=cfg.shadows, stride=cfg.record_stride, look=look(st.ep),
+                                geom_size=geom_size(st.ep))
             return MotionFrames(fr.rgb, fr.depth, fr.K, fr.cam2world, _proprio(world, d, st.k), robot.tcp_pose(d, rb)[0])
-        fr = raycast.render(world, d, st.ep.geom_rgba, cams=wrist, shadows=cfg.shadows, look=look(st.ep))
+        fr = raycast.render(world, d, st.ep.geom_rgba, cams=wrist, shadows=cfg.shadows, look=look(st.ep), geom_size=geom_size(st.ep))
         return WristFrames(fr.rgb[0], fr.depth[0], fr.cam2world[0], robot.tcp_pose(d, rb)[0])
 
     return obs
@@ -144,8 +155,11 @@ def step(world: scene.World, task: base.Task, st: EnvState, action: jax.Array, c
     """Execute one keypose action (9,). Returns (state, ExecInfo)."""
     m = env_model(world, st.ep)
     rb = robot.robot_of(world.mjx_model)
-    d, info = control.execute(m, st.d, action, rb, cfg.control, _motion_observer(world, st, rb, cfg))
+    disturb, fires = displacelib.motion(world, st.ep.displace, st.d, rb, cfg.control)
+    d, info = control.execute(m, st.d, action, rb, cfg.control, _motion_observer(world, st, rb, cfg), disturb)
     ep = task.update(world, d, st.ep)
+    if st.ep.displace is not None:
+        ep = ep._replace(displace=displacelib.after(st.ep.displace, fires))
     failed = st.failed | ~info.ok
     reason = jnp.where(st.failed, st.reason, info.reason)
     return EnvState(d, ep, st.k + 1, failed, reason), info
@@ -182,6 +196,38 @@ def demo(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Arr
     return Demo(obs, keyframes, n, wrist, ok, st.failed, st.reason, st.ep.variation)
 
 
+class ReplanOut(NamedTuple):
+    """One closed-loop expert episode (`replan_run`)."""
+
+    success: jax.Array  # bool
+    steps: jax.Array  # int32 keyframes executed until success (all of them if it never did)
+    failed: jax.Array  # bool: an action failed
+    displaced: jax.Array  # bool: the episode's displacement happened (False without one)
+
+
+def replan_run(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Array, cfg: SimConfig,
+               max_steps: int, displace: jax.Array | None = None, strengths: jax.Array | None = None) -> ReplanOut:
+    """The task's expert in the loop, as a policy is evaluated: before every keyframe it plans
+    the next keypose from the true state (`task.replan`), for at most max_steps keyframes,
+    ending at the first success (vmap this). displace, strengths: as `reset` takes them."""
+    if getattr(task, "replan", None) is None:
+        raise BadInput(f"task {task.name} has no re-planning expert (Task.replan)")
+    st = reset(world, task, key, variation, strengths, displace)
+
+    def body(c, _):
+        st, done, succ, n = c
+        new, _ = step(world, task, st, task.replan(world, st.d, st.ep), cfg)
+        ok = task.success(world, new.d, new.ep)
+        st = jax.tree.map(lambda a, b: jnp.where(done, b, a), new, st)
+        n = n + (~done).astype(jnp.int32)
+        succ = succ | (ok & ~done)
+        return (st, done | ok | new.failed, succ, n), None
+
+    (st, _, succ, n), _ = jax.lax.scan(body, (st, jnp.bool_(False), jnp.bool_(False), jnp.int32(0)), None, length=max_steps)
+    displaced = jnp.bool_(False) if st.ep.displace is None else st.ep.displace.done
+    return ReplanOut(succ, n, st.failed, displaced)
+
+
 def batched(fn, vectorise: bool | None = None):
     """Map a one-environment function over a leading batch axis: vmap on accelerators,
     `lax.map` (a loop) on the CPU, where XLA runs vmapped MJX far slower than a loop over
@@ -201,43 +247,66 @@ def demo_fn(world: scene.World, task: base.Task, cfg: SimConfig, setting: pertur
     return jax.jit(batched(lambda k, v: demo(world, task, k, v, cfg, s)))
 
 
-def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int = 5, shadows: bool = False):
+def video_frames(world: scene.World, task: base.Task, st: EnvState, every: int = 5, shadows: bool = False,
+                 max_steps: int | None = None):
     """Front and wrist frames (T, 2, H, W, 3) of the expert's episode from state `st`, one
-    every `every` substeps, and whether it succeeded. Host-side convenience for the CLI."""
+    every `every` substeps, and whether it succeeded. max_steps: the expert re-plans every
+    keyframe from the true state (`task.replan`, as `replan_run`), for at most that many, up to
+    its success (what a displaced episode needs); None: the expert's plan from `st`.
+    Host-side convenience for the CLI."""
     cams = (CAMERA_NAMES.index("front"), CAMERA_NAMES.index("wrist"))
     ccfg = dataclasses.replace(control.ControlConfig(), record_every=every)
     rb = robot.robot_of(world.mjx_model)
 
+    def act(st, action):
+        m = env_model(world, st.ep)
+        obs = lambda d: raycast.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows, look=look(st.ep),  # noqa: E731
+                                       geom_size=geom_size(st.ep)).rgb
+        disturb, fires = displacelib.motion(world, st.ep.displace, st.d, rb, ccfg)
+        d, info = control.execute(m, st.d, action, rb, ccfg, obs, disturb)
+        ep = task.update(world, d, st.ep)
+        if st.ep.displace is not None:
+            ep = ep._replace(displace=displacelib.after(st.ep.displace, fires))
+        return EnvState(d, ep, st.k + 1, st.failed | ~info.ok, st.reason), info.frames
+
     @jax.jit
     def run(st):
-        keyframes, n = task.expert(world, st.d, st.ep)
-        obs = lambda d: raycast.render(world, d, st.ep.geom_rgba, cams=cams, shadows=shadows, look=look(st.ep)).rgb  # noqa: E731
+        if max_steps is None:
+            keyframes, n = task.expert(world, st.d, st.ep)
+            st, frames = jax.lax.scan(act, st, keyframes)
+            return frames, n, task.success(world, st.d, st.ep) & ~st.failed
 
-        def body(st, action):
-            m = env_model(world, st.ep)
-            d, info = control.execute(m, st.d, action, rb, ccfg, obs)
-            ep = task.update(world, d, st.ep)
-            return EnvState(d, ep, st.k + 1, st.failed | ~info.ok, st.reason), info.frames
+        def body(c, _):
+            st, done, n = c
+            new, frames = act(st, task.replan(world, st.d, st.ep))
+            ok = task.success(world, new.d, new.ep)
+            st = jax.tree.map(lambda a, b: jnp.where(done, b, a), new, st)
+            n = n + (~done).astype(jnp.int32)
+            return (st, done | ok | new.failed, n), frames
 
-        st, frames = jax.lax.scan(body, st, keyframes)
+        (st, _, n), frames = jax.lax.scan(body, (st, jnp.bool_(False), jnp.int32(0)), None, length=max_steps)
         return frames, n, task.success(world, st.d, st.ep) & ~st.failed
 
     frames, n, ok = run(st)
-    frames = np.asarray(frames)[: int(n)]  # the padding keyframes repeat the last: not shown
+    frames = np.asarray(frames)[: int(n)]  # the padding keyframes repeat the last (or held the state): not shown
     return frames.reshape((-1,) + frames.shape[2:]), bool(ok)
 
 
-def sample_episode(task: base.Task, seed: int, variation: int | None = None, setting: perturb.Setting | None = None):
+def sample_episode(task: base.Task, seed: int, variation: int | None = None, setting: perturb.Setting | None = None,
+                   displace: str | None = None, perturbable: bool = False):
     """One sampled, settled episode for the command lines: (world, state, variation). The
     variation defaults to one drawn from the seed; BadInput if it is out of range. setting:
-    an evaluation setting (`cpjax.sim.perturb`) to sample it under."""
+    an evaluation setting (`cpjax.sim.perturb`) to sample it under; displace: a mid-motion
+    displacement of `cpjax.sim.displace` (refused in one line where the task lacks it). With a
+    setting, or perturbable, the world is `perturb.world`'s (with the distractor slots)."""
     if variation is None:
         variation = int(jax.random.randint(jax.random.PRNGKey(seed + 7919), (), 0, task.n_variations))
     try:
         task.check_variation(variation)
     except ValueError as e:
         raise BadInput(str(e)) from None
-    world = task.world()
+    world = task.world() if setting is None and not perturbable else perturb.world(task)
     s = None if setting is None else setting.strengths(task)
-    st = jax.jit(lambda k, v, s: reset(world, task, k, v, s))(jax.random.PRNGKey(seed), jnp.int32(variation), s)
+    dp = None if displace is None else jnp.int32(displacelib.check(task, displace))
+    st = jax.jit(lambda k, v, s, dp: reset(world, task, k, v, s, dp))(jax.random.PRNGKey(seed), jnp.int32(variation), s, dp)
     return world, st, variation

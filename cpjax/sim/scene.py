@@ -54,6 +54,34 @@ STATIC_CONTACT = 'contype="4" conaffinity="0"'
 # conaffinity 1; conaffinity 0 spares pairs with the table and with each other).
 HAND_ONLY_CONTACT = 'contype="1" conaffinity="0"'
 
+# COLOSSEUM's distractor objects (`cpjax.sim.perturb`'s "distractor" factor): slots of static
+# bodies "distractor{i}" with one geom "distractor{i}_g" each, a box at even i and an upright
+# capsule at odd i, built at their largest size (so the bounding radius MuJoCo computes bounds
+# every size drawn) and parked under the floor, out of every camera's sight, until a factor
+# places them on the table. They are seen, not touched (NO_CONTACT): COLOSSEUM's distractors are
+# free objects a push moves aside, which a static body here could not be (static, they blocked
+# reach_and_drag's dragged cube: its expert 16 of 20), and without contact pairs the world with
+# parked slots steps as the task's own, bit for bit.
+DISTRACTOR = "distractor"
+DISTRACTOR_TYPES = ("box", "capsule")
+DISTRACTOR_MAX = {"box": (0.045, 0.045, 0.06), "capsule": (0.035, 0.05, 0.0)}  # half sizes (m): MuJoCo's size
+DISTRACTOR_PARK_Z = -0.5  # below the floor plane: no ray reaches it, no object comes near
+
+
+def distractor_type(i: int) -> str:
+    return DISTRACTOR_TYPES[i % len(DISTRACTOR_TYPES)]
+
+
+def distractors_mjcf(n: int) -> str:
+    """n parked distractor slots (see DISTRACTOR)."""
+    out = []
+    for i in range(n):
+        kind = distractor_type(i)
+        size = _fmt(DISTRACTOR_MAX[kind][:3 if kind == "box" else 2])
+        out.append(f'<body name="{DISTRACTOR}{i}" pos="{_fmt((0.2, 0.3 * i, DISTRACTOR_PARK_Z))}">'
+                   f'<geom name="{DISTRACTOR}{i}_g" type="{kind}" size="{size}" rgba="0.5 0.5 0.5 1" {NO_CONTACT}/></body>')
+    return "\n".join(out)
+
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
@@ -76,11 +104,12 @@ def _camera_mjcf(name: str, eye, target, fovy: float) -> str:
 
 
 def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_actuators: str = "",
-               max_geom_pairs: int = -1) -> str:
+               max_geom_pairs: int = -1, distractors: int = 0) -> str:
     """Full MJCF text of the world with a task's bodies (`task_xml`, a worldbody fragment).
 
     Every name in `graspable` gets an inactive weld to the hand (RLBench-style attachment).
     max_geom_pairs > 0 caps the pairs MJX collides per geom-type kind (see Task.max_geom_pairs).
+    distractors: parked distractor slots after the task's bodies (see DISTRACTOR).
     """
     custom = (f'<custom><numeric name="max_geom_pairs" data="{int(max_geom_pairs)}"/></custom>'
               if max_geom_pairs > 0 else "")
@@ -118,6 +147,7 @@ def scene_mjcf(task_xml: str, graspable: Sequence[str], cfg: SceneConfig, extra_
     {cams}
     {robot.mjcf(ROBOT_BASE)}
     {task_xml}
+    {distractors_mjcf(distractors)}
   </worldbody>
   <equality>
     {welds}
@@ -181,9 +211,11 @@ def build_world(
     textures: dict[str, int] | None = None,
     extra_actuators: str = "",
     max_geom_pairs: int = -1,
+    distractors: int = 0,
 ) -> World:
-    """Compile the world with a task's bodies; `textures` maps geom names to texture ids."""
-    xml = scene_mjcf(task_xml, graspable, cfg, extra_actuators, max_geom_pairs)
+    """Compile the world with a task's bodies; `textures` maps geom names to texture ids;
+    `distractors` parked distractor slots (see DISTRACTOR)."""
+    xml = scene_mjcf(task_xml, graspable, cfg, extra_actuators, max_geom_pairs, distractors)
     m = mujoco.MjModel.from_xml_string(xml)
     name = lambda kind, n: mujoco.mj_name2id(m, kind, n)  # noqa: E731
     jnt = [name(mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(robot.N_ARM)]

@@ -11,10 +11,12 @@ the last T instants in a ring buffer in the rollout state (`cpjax.train.ring`), 
 policy renders both stages' dynamic views at every keyframe; the sweep stays one program a task.
 
     python -m cpjax.train.evaluate --ckpt DIR [--tasks T1,T2] [--episodes 25] [--seeds 3] [--video N]
-                                   [--perturb FACTOR[,FACTOR]] [--strength 1.0]
+                                   [--perturb FACTOR[,FACTOR]] [--strength 1.0] [--displace target|base]
 
 --perturb draws every episode (the same episodes, keys and variations) under COLOSSEUM's
 perturbation factors (`cpjax.sim.perturb`); its results go to RUN/perturb/SETTING by default.
+--displace moves an object mid-motion in every episode (`cpjax.sim.displace`, on the tasks that
+declare it), into RUN/displace/SETTING.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from cpjax.errors import BadInput
 from cpjax._compile import compile_missing, live_programs, program_groups
 from cpjax.nets import policy, text
 from cpjax.schema import CAMERA_NAMES
-from cpjax.sim import media, perturb, rollout
+from cpjax.sim import displace as displacelib, media, perturb, rollout
 from cpjax.sim.generate import episode_keys
 from cpjax.sim.tasks import get_task, get_tasks, vocabulary
 from cpjax.train import checkpoint
@@ -64,9 +66,11 @@ class EvalOut(NamedTuple):
 @functools.lru_cache(maxsize=None)
 def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, mesh=None):
     """Jitted (params, glc, keys [E, 2], variations [E], tokens [E, L], mask [E, L][,
-    strengths [E, F]]) -> EvalOut; glc: the frozen GLC of variants D-F (None otherwise);
-    strengths: each episode's COLOSSEUM factors (`cpjax.sim.perturb`, one column a factor of
-    FACTOR_NAMES), None (the default) for none: a program of its own, with no factor traced.
+    strengths [E, F][, displace [E]]]) -> EvalOut; glc: the frozen GLC of variants D-F (None
+    otherwise); strengths: each episode's COLOSSEUM factors (`cpjax.sim.perturb`, one column a
+    factor of FACTOR_NAMES), None (the default) for none: a program of its own, with no factor
+    traced; displace: each episode's mid-motion displacement (`cpjax.sim.displace` setting
+    codes), None for none, likewise.
 
     full_length: simulate all max_steps even when every episode has ended (ended episodes
     still only hold their state): the sweep's worst-case time, for benchmarks.
@@ -83,9 +87,9 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
     front = CAMERA_NAMES.index("front")
     on = rollout.batched
 
-    def run(params, glc, keys, variations, tokens, mask, strengths):
+    def run(params, glc, keys, variations, tokens, mask, strengths, displace):
         e = keys.shape[0]
-        st = on(lambda k, v, s: rollout.reset(world, task, k, v, s))(keys, variations, strengths)
+        st = on(lambda k, v, s, dp: rollout.reset(world, task, k, v, s, dp))(keys, variations, strengths, displace)
         s = world.cfg.image_size
         frames = jnp.zeros((max_steps + 1, e, s, s, 3), jnp.uint8) if video else jnp.zeros((), jnp.uint8)
         ring = None
@@ -129,11 +133,11 @@ def eval_fn(world, task, cfg, video: bool = False, full_length: bool = False, me
 
     if mesh is not None and mesh.size > 1:
         env = P("data")
-        run = jax.shard_map(run, mesh=mesh, in_specs=(P(), P(), env, env, env, env, env),
+        run = jax.shard_map(run, mesh=mesh, in_specs=(P(), P(), env, env, env, env, env, env),
                             out_specs=(env, env, env, P(None, "data") if video else P()), check_vma=False)
 
-    def program(params, glc, keys, variations, tokens, mask, strengths=None):
-        succ, n, failed, frames = run(params, glc, keys, variations, tokens, mask, strengths)
+    def program(params, glc, keys, variations, tokens, mask, strengths=None, displace=None):
+        succ, n, failed, frames = run(params, glc, keys, variations, tokens, mask, strengths, displace)
         return EvalOut(succ, n, failed, frames if video else None)
 
     return jax.jit(program)
@@ -187,7 +191,8 @@ def _place(x, sharding):
     return global_array(local_value(x), sharding)
 
 
-def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params=None, setting=None):
+def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params=None, setting=None,
+            displacement=None):
     """Each task's sweep: [(program key, arguments, variations)] in task order, and
     {program key: its lowerer} (the key: the jitted program and its argument signature)."""
     try:  # parameters of another variant: one line, before anything compiles
@@ -197,6 +202,9 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
     if setting is not None:  # a factor that does not apply to a task: one line, before anything compiles
         for name in tasks:
             perturb.factors_of(get_task(name), setting)
+    if displacement is not None:  # likewise a displacement the task does not declare
+        for name in tasks:
+            displacelib.check(get_task(name), displacement)
     mesh = make_mesh() if mesh is None else mesh
     rep, env = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
     # Without L_cgc's convs, which inference never reads: every variant's sweeps are the same programs.
@@ -207,7 +215,8 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
     inputs, lowerers = [], {}
     for ti, name in enumerate(tasks):
         task = get_task(name)
-        world = task.world(cfg.sim.scene)
+        # a setting's episodes in the world with the distractor slots (parked where no factor places them)
+        world = task.world(cfg.sim.scene) if setting is None else perturb.world(task, cfg.sim.scene)
         ks, vs = zip(*[episode_keys(cfg.eval.seed + 1000 * s + ti, task, 0, episodes) for s in range(seeds)])
         keys, variations = np.concatenate(ks), np.concatenate(vs)
         instr = [task.instruction(int(v)) for v in variations]
@@ -216,6 +225,9 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
         args = (params, glc_params, *(global_array(pad(a), env) for a in (keys, variations, tok, mask)))
         if setting is not None:  # every episode under the setting: one column a factor
             args = (*args, global_array(pad(np.tile(setting.strengths(task), (e, 1))), env))
+        if displacement is not None:  # every episode displaced (the strengths' slot None without a setting)
+            codes = global_array(pad(np.full(e, displacelib.code(displacement), np.int32)), env)
+            args = (*args, None, codes) if setting is None else (*args, codes)
         key = (eval_fn(world, task, cfg, video > 0, full_length, mesh), _signature(args))
         inputs.append((key, args, variations))
         lowerers[key] = functools.partial(key[0].lower, *args)
@@ -223,7 +235,8 @@ def _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab
 
 
 def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0,
-               full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None, setting=None) -> int:
+               full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None, setting=None,
+               displacement: str | None = None) -> int:
     """Compile the programs of `evaluate` with the same arguments ahead of it, so that it then
     compiles nothing: the pipeline runs this in a thread while training runs, and the tasks'
     programs (MJX worlds with the policy in the loop, a minute or more each to compile on a GPU
@@ -234,7 +247,8 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
     (`_compile.live_programs`: more than six tasks on the CPU), as `evaluate` then compiles
     and releases them a group at a time.
     """
-    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params, setting)
+    _, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params, setting,
+                          displacement)
     if live_programs(len(lowerers)) < len(lowerers):
         return 0
     todo = [k for k in lowerers if k not in _PROGRAMS]
@@ -243,7 +257,8 @@ def precompile(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, v
 
 
 def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, video: int = 0, progress=None,
-             full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None, setting=None):
+             full_length: bool = False, mesh=None, vocab: tuple[str, ...] = (), glc_params=None, setting=None,
+             displacement: str | None = None):
     """Success per task (per seed, mean and std over seeds, per variation) as a dict, and the
     first `video` episodes' front-camera frames per task ({task: uint8 [T, H, W, 3] list}).
     vocab: the policy's instruction vocabulary (a checkpoint's own; empty: this code's,
@@ -251,13 +266,16 @@ def evaluate(params, cfg, tasks: tuple[str, ...], episodes: int, seeds: int, vid
     TrainState.frozen); parameters of another variant than cfg's are refused in one line.
     setting: an evaluation setting of `cpjax.sim.perturb` (the same episodes, each drawn
     under it); a factor that does not apply to one of the tasks is refused in one line.
+    displacement: a setting of `cpjax.sim.displace` ("target", "base"), every episode displaced
+    mid-motion; refused in one line for a task that does not declare it.
 
     Impure only through `progress(task, seconds)`. All seeds' episodes of a task run in one
     batch of E = episodes x seeds, split over the devices of `mesh` (default: every device of
     every process, see cpjax.train.distributed).
     """
     results, videos = {}, {}
-    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params, setting)
+    inputs, lowerers = _sweeps(params, cfg, tasks, episodes, seeds, video, full_length, mesh, vocab, glc_params, setting,
+                               displacement)
     # Every task's sweep compiles side by side, once a process (or ahead, in `precompile`); on
     # the CPU at most `_compile.live_programs` tasks' programs are held at once (their memory
     # mappings are limited), so there several groups compile one after the other, each
@@ -334,8 +352,11 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"an evaluation setting: COLOSSEUM's factors, together ({', '.join(perturb.FACTOR_NAMES)}, "
                         f"or {perturb.ALL}: every factor that applies to a task)")
     p.add_argument("--strength", type=float, default=1.0, help="of --perturb's factors, in [0, 1] (1: COLOSSEUM's ranges)")
+    p.add_argument("--displace", default=None, metavar="|".join(displacelib.SETTINGS),
+                   help="an evaluation setting: an object moved mid-motion (tasks that declare it: stack_two_blocks)")
     p.add_argument("--out", default=None,
-                   help="where results go (default: the run directory; with --perturb, RUN/perturb/SETTING)")
+                   help="where results go (default: the run directory; with --perturb, RUN/perturb/SETTING; "
+                        "with --displace, RUN/displace/SETTING)")
     return p
 
 
@@ -352,6 +373,10 @@ def check_args(args) -> tuple[str, ...] | None:
         raise BadInput("--strength needs --perturb")
     if args.perturb is not None:
         perturb.parse(args.perturb, args.strength)
+    if args.displace is not None:
+        displacelib.code(args.displace)
+    if args.perturb is not None and args.displace is not None:
+        raise BadInput("--perturb and --displace are separate settings: give one")
     return None if args.tasks is None else tuple(t.name for t in get_tasks(args.tasks))
 
 
@@ -370,18 +395,24 @@ def _evaluate(args) -> int:
     if setting is not None:
         for t in tasks:
             perturb.factors_of(get_task(t), setting)
-    default_out = ckpt.parent if setting is None else ckpt.parent / "perturb" / setting.name
+    if args.displace is not None:
+        for t in tasks:
+            displacelib.check(get_task(t), args.displace)
+    default_out = (ckpt.parent / "perturb" / setting.name if setting is not None
+                   else ckpt.parent / "displace" / args.displace if args.displace is not None else ckpt.parent)
     out = cli.check_dir(Path(args.out) if args.out else default_out, "--out")  # before the sweep, not after
     # Only the network's fields matter to evaluation: a checkpoint that predates a training
     # field (its config lacks it) still evaluates.
     state = checkpoint.restore(ckpt, init_state(cfg), cfg, only="net.")
     t0 = time.time()
     results, videos = evaluate(state.params, cfg, tasks, episodes, seeds, args.video, progress_line,
-                               vocab=checkpoint.read_vocab(ckpt), glc_params=state.frozen, setting=setting)
+                               vocab=checkpoint.read_vocab(ckpt), glc_params=state.frozen, setting=setting,
+                               displacement=args.displace)
     print(write_results(out, results, videos))
     n = episodes * seeds * len(tasks)
     dt = time.time() - t0
-    print(json.dumps({"ckpt": str(ckpt), "perturb": None if setting is None else setting.name, "out": str(out), "episodes": n, "seconds": round(dt, 1), "episodes_per_second": round(n / dt, 2),
+    print(json.dumps({"ckpt": str(ckpt), "perturb": None if setting is None else setting.name, "displace": args.displace,
+                      "out": str(out), "episodes": n, "seconds": round(dt, 1), "episodes_per_second": round(n / dt, 2),
                       "device": jax.devices()[0].device_kind,
                       "average_success": sum(r["success_mean"] for r in results.values()) / len(results)}))
     return 0

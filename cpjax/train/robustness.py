@@ -10,7 +10,7 @@ variations of the evaluation's seeds, as `python -m cpjax.train.evaluate`), so a
 drop against none is a paired difference; a factor's strengths are a per-episode input, so
 the settings x seeds x episodes of a task are one batch of one program. A factor that does not
 apply to a task is reported "n/a" with the reason, and COLOSSEUM's factors not built here
-(object size, distractors) "not built": none is silently left out.
+(object size) "not built": none is silently left out.
 
 Writes (atomically) OUT/robustness.json: per task and setting the success per seed, mean,
 population std and the drop (none's mean minus the setting's), and the reasons of the n/a
@@ -73,7 +73,7 @@ def robustness(params, cfg, tasks, episodes: int, seeds: int, factors=perturb.FA
     for ti, name in enumerate(tasks):
         task = get_task(name)
         rows, skipped = perturb.table_settings(task, tuple(factors))
-        world = task.world(cfg.sim.scene)
+        world = perturb.world(task, cfg.sim.scene)  # with the distractor slots
         ks, vs = zip(*[episode_keys(cfg.eval.seed + 1000 * s + ti, task, 0, episodes) for s in range(seeds)])
         keys, variations = np.concatenate(ks), np.concatenate(vs)  # the evaluation's episodes, seed by seed
         tok, mask = text.tokenize([task.instruction(int(v)) for v in variations], cfg.net.text_len, cfg.net.text_vocab,
@@ -106,7 +106,7 @@ def columns(results: dict, factors=perturb.FACTOR_NAMES) -> list[str]:
 def markdown(results: dict, factors=perturb.FACTOR_NAMES) -> str:
     """Tasks as rows, settings as columns: success "mean +- std (drop)" in percent, n/a where
     a factor does not apply (the reasons under the table), "not built" for COLOSSEUM's
-    factors this code does not have yet (object size, distractors)."""
+    factors this code does not have yet (object size)."""
     cols = columns(results, factors)
     lines = ["| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     notes = []

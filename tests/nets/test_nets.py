@@ -13,7 +13,7 @@ from cpjax import optim
 from cpjax.losses import soft_cross_entropy
 from cpjax.nets import heads, layers, mvt, policy, text
 from cpjax.schema import PROPRIO, words
-from cpjax.sim.tasks import TASKS, vocabulary
+from cpjax.sim.tasks import REAL_TASKS, TASKS, vocabulary
 
 CFG = mvt.NetConfig(image_size=16, patch=4, width=32, heads=2, depth_view=1, depth_joint=1, im_channels=8,
                     text_len=8, text_depth=1, head_hidden=16)
@@ -88,9 +88,13 @@ def test_convex_upsample_of_a_constant_is_the_constant():
 
 
 def test_tokenizer_gives_every_task_word_its_own_id():
-    every = {w for t in TASKS.values() for v in range(t.n_variations) for w in words(t.instruction(v))}
+    every = {w for t in (*TASKS.values(), *REAL_TASKS.values()) for v in range(t.n_variations)
+             for w in words(t.instruction(v))}
     vocab = vocabulary()
     assert set(vocab) == every and len(vocab) == len(every)
+    # The real-world tasks' words come after RLBench's: registering them changed no earlier id.
+    rlbench = {w for t in TASKS.values() for v in range(t.n_variations) for w in words(t.instruction(v))}
+    assert set(vocab[:len(rlbench)]) == rlbench
     tok, mask = text.tokenize(["Push the maroon button, then the blue button", "unheard"], 8, CFG.text_vocab, vocab)
     assert tok.shape == (2, 8) and mask[0].sum() == 8 and mask[1].sum() == 1
     assert tok[0, 0] == vocab.index("push") + 2 and tok[0, 1] == tok[0, 5]  # "the" twice, one id

@@ -123,6 +123,9 @@ def test_video(tmp_path, capsys):
     (["video", "--task", "stack_cups", "--perturb", "each", "--out", "{tmp}/x.mp4"], "--perturb each is render's"),
     (["generate", "--tasks", "stack_cups", "--episodes", "1", "--perturb", "ro_colour", "--out", "{tmp}/x"],
      "factor ro_colour does not apply to task stack_cups"),
+    (["video", "--task", "push_buttons", "--displace", "target", "--out", "{tmp}/x.mp4"],
+     "displacement 'target' does not apply to push_buttons"),
+    (["video", "--task", "stack_two_blocks", "--displace", "left", "--out", "{tmp}/x.mp4"], "unknown displacement 'left'"),
 ])
 def test_bad_input_one_line_exit_2_nothing_written(tmp_path, capsys, argv, message):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]

@@ -18,7 +18,8 @@ from cpjax.sim import perturb, raycast, rollout
 from cpjax.sim.tasks import get_task
 
 TASK = get_task("reach_and_drag")
-WORLD = TASK.world()
+WORLD = perturb.world(TASK)  # the settings' world: the task's with its distractor slots
+PLAIN = TASK.world()
 KEYS = [jax.random.PRNGKey(i) for i in range(8)]
 
 
@@ -160,7 +161,7 @@ def test_strength_zero_reproduces_the_episode_its_frames_and_physics():
     """Every factor at strength 0, through the path a sweep takes (reset with the setting, the
     render's Look and the model's fields from the episode, physics stepped with the arm
     driven off its home pose so the cube's contacts, friction and mass are in play): the same
-    state and frames as no setting at all, bit for bit."""
+    state and frames as no setting at all in the task's own world, bit for bit."""
     from mujoco import mjx
 
     from cpjax.sim.config import SimConfig
@@ -168,25 +169,74 @@ def test_strength_zero_reproduces_the_episode_its_frames_and_physics():
     cfg = SimConfig(record_wrist=False)
     zero = perturb.Setting((perturb.ALL,), 0.0).strengths(TASK)
 
-    def run(strengths):
+    def run(world, strengths):
         def f(key):
-            st = rollout.reset(WORLD, TASK, key, jnp.int32(3), strengths)
-            ob = rollout.observe(WORLD, st, cfg)
-            m = rollout.env_model(WORLD, st.ep)
+            st = rollout.reset(world, TASK, key, jnp.int32(3), strengths)
+            ob = rollout.observe(world, st, cfg)
+            m = rollout.env_model(world, st.ep)
             d = st.d.replace(ctrl=st.d.ctrl.at[:7].add(0.3))
             d = jax.lax.fori_loop(0, 20, lambda i, d: mjx.step(m, d), d)
-            return ob, d.qpos, d.qvel, d.efc_force
+            return ob, d.qpos, d.qvel, d.xpos[:PLAIN.mj_model.nbody]
         return jax.jit(f)(KEYS[3])
 
-    for a, b in zip(jax.tree.leaves(run(zero)), jax.tree.leaves(run(None))):
+    # In the settings' world (the task's with its distractor slots parked: out of every camera's
+    # sight, without contacts) and against the task's own world without a setting.
+    for a, b in zip(jax.tree.leaves(run(WORLD, zero)), jax.tree.leaves(run(PLAIN, None))):
         np.testing.assert_array_equal(a, b)
+
+
+def _plain_episode():
+    _, ep = TASK.sample(PLAIN, KEYS[0], jnp.int32(3))
+    return (ep._replace(scene=perturb.default_fields(PLAIN)),)
+
+
+def test_distractors_stand_on_the_table_clear_of_the_objects(episode):
+    """The distractor factor changes the distractor slots only (their bodies' positions, their
+    geoms' colours and sizes), puts the task's count of them (COLOSSEUM: 2 for reach_and_drag)
+    on the table inside the workspace, each resting on it, within its size range, clear of
+    every object's bounding sphere and of each other."""
+    qpos, _ = jax.jit(lambda k: TASK.sample(WORLD, k, jnp.int32(3)))(jax.random.PRNGKey(7))
+    slots = perturb.distractor_slots(WORLD)
+    assert len(slots) == perturb.n_distractors(TASK) == 2
+    bodies, geoms = [b for b, _, _ in slots], [g for _, g, _ in slots]
+    xy_obj, r_obj = perturb._occupied(WORLD, episode, qpos)
+    apply_q = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s, qpos))
+    (x0, x1), (y0, y1) = perturb.base.WORKSPACE
+    for k in KEYS:
+        ep = apply_q(episode, k, perturb.Setting(("distractor",)).strengths(TASK))
+        ch = changed(ep, episode)
+        assert set(ch) <= {".body_pos", ".geom_rgba", ".scene.geom_size"}, set(ch)
+        assert set(np.flatnonzero(ch.get(".body_pos", np.zeros((1, 3), bool)).any(-1))) <= set(bodies)
+        for path in (".geom_rgba", ".scene.geom_size"):
+            assert set(np.flatnonzero(ch.get(path, np.zeros((1, 3), bool)).any(-1))) <= set(geoms)
+        feet = []
+        for b, g, kind in slots:
+            p, size = np.asarray(ep.body_pos[b]), np.asarray(ep.scene.geom_size[g])
+            assert x0 <= p[0] <= x1 and y0 <= p[1] <= y1, (kind, p)
+            if kind == "box":
+                lo, hi = perturb.BOX_HALF_XY, perturb.BOX_HALF_Z
+                assert lo[0] <= size[0] <= lo[1] and lo[0] <= size[1] <= lo[1] and hi[0] <= size[2] <= hi[1]
+                half_h, foot = size[2], np.hypot(size[0], size[1])
+            else:
+                assert perturb.CAPSULE_R[0] <= size[0] <= perturb.CAPSULE_R[1]
+                assert perturb.CAPSULE_HALF[0] <= size[1] <= perturb.CAPSULE_HALF[1]
+                half_h, foot = size[0] + size[1], size[0]
+            np.testing.assert_allclose(p[2] - half_h, perturb.scene.TABLE_Z, atol=1e-6)  # resting on the table
+            gap = np.linalg.norm(np.asarray(xy_obj) - p[:2], axis=-1) - np.asarray(r_obj) - foot
+            assert gap.min() > perturb.DISTRACTOR_CLEAR, gap.min()
+            feet.append((p[:2], foot))
+        (pa, ra), (pb, rb) = feet
+        assert np.linalg.norm(pa - pb) - ra - rb > perturb.DISTRACTOR_CLEAR
 
 
 def test_refusals_name_the_problem():
     with pytest.raises(BadInput, match="unknown factor 'mo_color'"):
         perturb.parse("mo_color")
     with pytest.raises(BadInput, match="not built yet"):
-        perturb.parse("distractor")
+        perturb.parse("mo_size")
+    with pytest.raises(ValueError, match="0 distractor slots, task reach_and_drag needs 2: build it with cpjax.sim.perturb.world"):
+        jax.eval_shape(lambda ep, s: perturb.apply(PLAIN, TASK, ep, KEYS[0], s), *_plain_episode(),
+                       perturb.Setting(("distractor",)).strengths(TASK))
     with pytest.raises(BadInput, match=r"strength must be in \[0, 1\]"):
         perturb.parse("camera_pose", 1.5)
     with pytest.raises(BadInput, match="named twice"):
@@ -198,7 +248,7 @@ def test_refusals_name_the_problem():
         perturb.factors_of(get_task("push_buttons"), perturb.parse("mo_colour"))
     # "all" is every factor that applies: on stack_cups no object colour, friction or mass.
     assert perturb.factors_of(cups, perturb.parse("all")) == (
-        "mo_texture", "light_colour", "table_colour", "table_texture", "background_texture", "camera_pose")
+        "mo_texture", "light_colour", "table_colour", "table_texture", "background_texture", "camera_pose", "distractor")
     assert perturb.factors_of(TASK, perturb.parse("all")) == perturb.FACTOR_NAMES
 
 

@@ -12,19 +12,22 @@ import pytest
 from cpjax.schema import action_parts, proprio_parts
 from cpjax.sim import control, rollout
 from cpjax.sim.config import SimConfig
-from cpjax.sim.tasks import ALIASES, TASKS, get_task
+from cpjax.sim.tasks import ALIASES, REAL_TASKS, TASKS, get_task, get_tasks
 from cpjax.sim.tasks.base import free_qpos as base_free_qpos
 
 CFG = SimConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
 SEEDS = 3
 
 
-@pytest.fixture(scope="module", params=list(TASKS))
+EVERY_TASK = {**TASKS, **REAL_TASKS}
+
+
+@pytest.fixture(scope="module", params=list(EVERY_TASK))
 def task_env(request):
     """A task, its world, its jitted `sample`, and one compiled run of SEEDS episodes (keys
     fold_in(11, i), variations 0, n // 2 and n - 1): success at reset and the expert's demo.
     One MJX program a task keeps the suite's compile time down."""
-    task = TASKS[request.param]
+    task = EVERY_TASK[request.param]
     world = task.world()
     sample = jax.jit(lambda k, v: task.sample(world, k, v))
 
@@ -60,8 +63,12 @@ def test_registry_names_order_and_aliases():
         short, _ = RLBENCH_18[name]
         assert ALIASES[short] == name and get_task(short) is TASKS[name]
         assert get_task(short.upper().replace(" ", "-")) is TASKS[name]
-    assert set(ALIASES.values()) <= set(TASKS)
-    known = ", ".join(sorted(TASKS))
+    assert set(ALIASES.values()) <= set(EVERY_TASK)
+    # The paper's real-world tasks, simulated, are found by name and alias but are not RLBench's "all".
+    assert get_task("stack 2 blocks") is REAL_TASKS["stack_two_blocks"]
+    assert get_task("Stack 2 blocks in between the bottles") is REAL_TASKS["stack_two_blocks_between_bottles"]
+    assert [t.name for t in get_tasks("all")] == list(TASKS) and not set(REAL_TASKS) & set(TASKS)
+    known = ", ".join(sorted(EVERY_TASK))
     with pytest.raises(ValueError, match=re.escape(f"unknown task 'open_fridge'; known tasks: {known}")):
         get_task("open_fridge")
 
@@ -117,7 +124,7 @@ def _template_regex(template: str) -> str:
 
 
 def test_every_variation_has_its_instruction():
-    for task in TASKS.values():
+    for task in EVERY_TASK.values():
         texts = [task.instruction(v) for v in range(task.n_variations)]
         rx = _template_regex(task.template)
         for t in texts:

@@ -223,11 +223,14 @@ def test_evaluate_refuses_an_unwritable_out_before_its_sweep(saved_run, capsys, 
     (["--perturb", "mo_color"], "unknown factor 'mo_color'"),
     (["--perturb", "camera_pose", "--strength", "2"], "--strength must be in [0, 1]"),
     (["--strength", "0.5"], "--strength needs --perturb"),
+    (["--displace", "target"], "displacement 'target' does not apply to push_buttons: it declares no displacement"),
+    (["--displace", "sideways", "--tasks", "stack_two_blocks"], "unknown displacement 'sideways'; known: none, target, base"),
+    (["--displace", "base", "--perturb", "mo_colour", "--tasks", "stack_two_blocks"], "--perturb and --displace are separate"),
 ])
 def test_evaluate_refuses_a_setting_before_its_sweep(saved_run, extra, needle, capsys):
-    """A factor that does not apply to a task is refused in one line, not skipped; nothing
-    is written."""
+    """A factor or displacement that does not apply to a task is refused in one line, not
+    skipped; nothing is written."""
     assert eval_main(["--ckpt", str(saved_run)] + extra) == EXIT_BAD_INPUT
     err = capsys.readouterr().err.strip()
     assert needle in err and len(err.splitlines()) == 1, err
-    assert not (saved_run / "perturb").exists()
+    assert not (saved_run / "perturb").exists() and not (saved_run / "displace").exists()

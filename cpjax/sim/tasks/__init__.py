@@ -1,4 +1,6 @@
-"""The task registry: RLBench names, with the paper's short names as aliases."""
+"""The task registry: RLBench's 18 tasks under their RLBench names, with the paper's short names
+as aliases (`TASKS`, what "all" means), and the paper's real-world tasks in simulation
+(`REAL_TASKS`), which get_task finds as well."""
 
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from cpjax.sim.tasks.reach_and_drag import ReachAndDrag
 from cpjax.sim.tasks.slide_block import SlideBlockToColorTarget
 from cpjax.sim.tasks.stack_blocks import StackBlocks
 from cpjax.sim.tasks.stack_cups import StackCups
+from cpjax.sim.tasks.stack_two_blocks import StackTwoBlocks
 from cpjax.sim.tasks.sweep_to_dustpan_of_size import SweepToDustpanOfSize
 from cpjax.sim.tasks.turn_tap import TurnTap
 
@@ -32,6 +35,8 @@ TASKS: dict[str, Task] = {t.name: t for t in (
     InsertOntoSquarePeg(), MeatOffGrill(), PlaceCups(), PlaceWineAtRackLocation(), PutGroceriesInCupboard(),
     PutItemInDrawer(), PutMoneyInSafe(), LightBulbIn(), PlaceShapeInShapeSorter(), StackCups(), SweepToDustpanOfSize(),
 )}
+# The paper's real-world tasks (its Section 4.5), simulated: not RLBench's, so not in "all".
+REAL_TASKS: dict[str, Task] = {t.name: t for t in (StackTwoBlocks(), StackTwoBlocks(bottles=True))}
 ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_target",
            "stack blocks": "stack_blocks", "open drawer": "open_drawer", "turn tap": "turn_tap",
            "close jar": "close_jar", "drag stick": "reach_and_drag", "insert peg": "insert_onto_square_peg",
@@ -39,7 +44,8 @@ ALIASES = {"push buttons": "push_buttons", "slide block": "slide_block_to_color_
            "place wine": "place_wine_at_rack_location", "put in cupboard": "put_groceries_in_cupboard",
            "put in drawer": "put_item_in_drawer", "put in safe": "put_money_in_safe",
            "screw bulb": "light_bulb_in", "sort shape": "place_shape_in_shape_sorter",
-           "stack cups": "stack_cups", "sweep to dustpan": "sweep_to_dustpan_of_size"}
+           "stack cups": "stack_cups", "sweep to dustpan": "sweep_to_dustpan_of_size",
+           "stack 2 blocks": "stack_two_blocks", "stack 2 blocks in between the bottles": "stack_two_blocks_between_bottles"}
 
 
 class UnknownTask(BadInput):
@@ -49,13 +55,14 @@ class UnknownTask(BadInput):
 def get_task(name: str) -> Task:
     """The task registered under `name` (or a paper alias); UnknownTask listing the known ones."""
     key = ALIASES.get(name.strip().lower().replace("-", " "), name.strip())
-    if key not in TASKS:
-        raise UnknownTask(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
-    return TASKS[key]
+    known = {**TASKS, **REAL_TASKS}
+    if key not in known:
+        raise UnknownTask(f"unknown task {name!r}; known tasks: {', '.join(sorted(known))}")
+    return known[key]
 
 
 def get_tasks(names: str) -> list[Task]:
-    """The tasks of a comma-separated list ("all": every registered task); UnknownTask for
+    """The tasks of a comma-separated list ("all": RLBench's 18, `TASKS`); UnknownTask for
     an unknown name or an empty list."""
     if names.strip() == "all":
         return list(TASKS.values())
@@ -68,13 +75,14 @@ def get_tasks(names: str) -> list[Task]:
 @functools.lru_cache(maxsize=1)
 def vocabulary() -> tuple[str, ...]:
     """The words of every registered task's instructions (all variations), first appearance
-    first, tasks in registration order: registering a task only appends words."""
+    first, tasks in registration order (RLBench's, then the real-world ones): registering a task
+    only appends words."""
     seen: dict[str, None] = {}
-    for task in TASKS.values():
+    for task in (*TASKS.values(), *REAL_TASKS.values()):
         for v in range(task.n_variations):
             for w in words(task.instruction(v)):
                 seen.setdefault(w, None)
     return tuple(seen)
 
 
-__all__ = ["Task", "TASKS", "ALIASES", "UnknownTask", "get_task", "get_tasks", "vocabulary"]
+__all__ = ["Task", "TASKS", "REAL_TASKS", "ALIASES", "UnknownTask", "get_task", "get_tasks", "vocabulary"]

@@ -8,6 +8,8 @@ with pure functions over one environment:
   expert(world, d, ep)             -> (keyframes (K, 9), n_keyframes): the demonstration
   update(world, d, ep)             -> ep, after each executed keyframe (progress bookkeeping)
   success(world, d, ep)            -> bool
+  replan(world, d, ep)             -> keyframe (9,): the expert from the true state (tasks
+                                      with `displaceable` settings, `cpjax.sim.displace`)
   instruction(variation)           -> str, RLBench's template filled in (Python, static)
 
 `Episode` carries what differs between environments of one compiled world: per-env model
@@ -56,6 +58,8 @@ class Episode(NamedTuple):
     # An evaluation setting's other per-env fields (cpjax.sim.perturb.SceneFields: cameras,
     # friction, mass, textures, lights); None: the model's own (every task's sample).
     scene: Any = None
+    # An object moved mid-motion (cpjax.sim.displace.Displacement); None: nothing moves.
+    displace: Any = None
 
 
 class Task:
@@ -76,6 +80,11 @@ class Task:
     # (MJX's max_geom_pairs, a bounding-sphere broad phase; planes are exempt). Set it above
     # the most pairs whose bounding spheres overlap at once, and none that can touch is lost.
     max_geom_pairs: int = -1
+    # Mid-motion displacements (cpjax.sim.displace): setting -> (body moved, body held as its
+    # motion starts, or None for nothing); and `replan`, the expert from the true state, which
+    # such a task defines as a method (world, d, ep) -> keypose (9,). None: neither.
+    displaceable: dict = {}
+    replan = None
 
     def objects_xml(self) -> str:
         raise NotImplementedError
@@ -112,19 +121,21 @@ class Task:
             raise ValueError(f"variation {v} out of range for task {self.name!r}: expected 0..{self.n_variations - 1}")
         return v
 
-    def world(self, cfg: scene.SceneConfig = scene.SceneConfig(), capped: bool = True) -> scene.World:
+    def world(self, cfg: scene.SceneConfig = scene.SceneConfig(), capped: bool = True, distractors: int = 0) -> scene.World:
         """The compiled world of this task (cached per config). capped=False: without the
-        max_geom_pairs cap, every candidate pair collided (for measuring what the cap drops)."""
-        return _world(self, cfg, capped)
+        max_geom_pairs cap, every candidate pair collided (for measuring what the cap drops).
+        distractors: parked distractor slots (scene.DISTRACTOR; `cpjax.sim.perturb.world`
+        builds the world of the evaluation settings with the task's count)."""
+        return _world(self, cfg, capped, distractors)
 
     def __repr__(self) -> str:
         return f"<task {self.name}: {self.n_variations} variations>"
 
 
 @functools.lru_cache(maxsize=None)
-def _world(task: Task, cfg: scene.SceneConfig, capped: bool = True) -> scene.World:
+def _world(task: Task, cfg: scene.SceneConfig, capped: bool = True, distractors: int = 0) -> scene.World:
     return scene.build_world(task.objects_xml(), task.graspable, cfg, task.textures(),
-                             max_geom_pairs=task.max_geom_pairs if capped else -1)
+                             max_geom_pairs=task.max_geom_pairs if capped else -1, distractors=distractors)
 
 
 # --- shared helpers -----------------------------------------------------------------------------
