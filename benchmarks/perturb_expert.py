@@ -3,7 +3,9 @@ a task and setting (none, each factor that applies, all), physics only (the expe
 true state, not the cameras, so no frame is rendered). Every setting of a task plays the same
 episodes, in one compiled program a task (the factors' strengths are a per-episode input).
 
-    python benchmarks/perturb_expert.py [--tasks reach_and_drag,...] [--episodes 20] --out r.json
+    python benchmarks/perturb_expert.py [--tasks reach_and_drag,...] [--factors mo_size,...] [--episodes 20] --out r.json
+
+--factors: the table's factors (default every one; "all" is then all of those that apply).
 """
 
 from __future__ import annotations
@@ -29,12 +31,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--tasks", default=",".join(PAPER_TASKS + ("slide_block_to_color_target",)))
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--factors", default=",".join(perturb.FACTOR_NAMES))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
+    factors = perturb.parse(a.factors).factors
     out = {}
     for task in get_tasks(a.tasks):
-        rows, skipped = perturb.table_settings(task)
+        rows, skipped = perturb.table_settings(task, factors)
         world = perturb.world(task)  # with the distractor slots
         keys, variations = episode_keys(a.seed, task, 0, a.episodes)
         n = len(rows)

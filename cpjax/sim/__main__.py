@@ -156,9 +156,9 @@ def perturb_sheet(world, task, st, seed: int):
 
     @jax.jit
     def frames(d, ep, strengths):  # one program for every row: the strengths are its input
-        ep = perturb.apply(world, task, ep, key, strengths, d.qpos)
+        ep, qpos = perturb.apply(world, task, ep, key, strengths, d.qpos)
         m = rollout.env_model(world, ep)
-        d = mjx.camlight(m, mjx.kinematics(m, d))  # the cameras a setting moved, the distractors it placed
+        d = mjx.camlight(m, mjx.kinematics(m, d.replace(qpos=qpos)))  # the cameras a setting moved, the objects it placed or resized
         return raycast.render(world, d, ep.geom_rgba, look=rollout.look(ep), geom_size=rollout.geom_size(ep)).rgb
 
     settings, skipped = perturb.table_settings(task)

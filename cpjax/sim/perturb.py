@@ -32,8 +32,10 @@ larger of two geoms' (Bullet multiplies), so the table's contact surface takes t
 as well (every other object's coefficient is 1, at or above the range, and keeps its contacts).
 Distractors are seen, not touched (COLOSSEUM spawns free objects from its library): boxes and
 upright capsules of random sizes and palette colours in parked slots of the world (`world`,
-scene.DISTRACTOR) without contacts, so physics is the unperturbed one.
-Object size is not built yet (`UNBUILT`).
+scene.DISTRACTOR) without contacts, so physics is the unperturbed one. Object size scales the
+named objects' geoms (sizes, and offsets from their body's origin) uniformly, as CoppeliaSim's
+set_scale does, and keeps their masses (CoppeliaSim scales those too); the task (`Task.resize`)
+puts them back at rest and its expert and success read the scales.
 """
 
 from __future__ import annotations
@@ -55,11 +57,14 @@ PERTURB_SALT = 0x70E7  # fold_in of the episode's key: the perturbation's draws,
 
 # Which factors exist, in COLOSSEUM's json order (colosseum/assets/json/<task>.json, settings
 # 2-17 less its RLBench-variation settings 13 and 15). The index of a factor is its key's fold_in.
-# "distractor" (COLOSSEUM's setting 11) came last, after the others' keys were fixed.
+# "distractor" (COLOSSEUM's setting 11), then "mo_size" and "ro_size" (its 6 and 7) came last,
+# after the others' keys were fixed.
 FACTOR_NAMES = ("mo_colour", "ro_colour", "mo_texture", "ro_texture", "light_colour", "table_colour", "table_texture",
-                "background_texture", "camera_pose", "friction", "mass", "distractor")
+                "background_texture", "camera_pose", "friction", "mass", "distractor", "mo_size", "ro_size")
+# The order `apply` runs them in: the sizes before the distractors, which keep clear of the
+# objects as they then are.
+RUN_ORDER = FACTOR_NAMES[:11] + ("mo_size", "ro_size", "distractor")
 ALL = "all"  # every factor that applies to the task, at once (COLOSSEUM's setting 1, "all_mixed")
-UNBUILT = ("mo_size", "ro_size")  # COLOSSEUM's settings 6 and 7
 
 # COLOSSEUM's ranges.
 LIGHT_RGB = (0.0, 0.5)  # light_color: color_range [[0, 0, 0], [0.5, 0.5, 0.5]], one colour for all lights (color_same)
@@ -107,30 +112,51 @@ class Objects:
     ro_texture: tuple[str, ...] = ()
     physics: tuple[str, ...] = ()
     mass: tuple[float, float] | None = None
+    # object_size: the entries each role scales (a body: all its geoms, about its origin; a
+    # geom: that box, about its foot), the scale range, and one scale for all (scale_same).
+    mo_size: tuple[str, ...] = ()
+    ro_size: tuple[str, ...] = ()
+    mo_scale: tuple[float, float] = (1.0, 1.0)
+    ro_scale: tuple[float, float] = (1.0, 1.0)
+    mo_size_same: bool = False
+    ro_size_same: bool = False
     why_not: tuple[tuple[str, str], ...] = ()  # (factor, reason) for factors left out on purpose
 
 
 # From COLOSSEUM's per-task yaml (colosseum/assets/configs/<task>.yaml, env.scene.factors).
 TASK_OBJECTS = {
-    # MO_COLOR/MO_TEXTURE [stick], RO_COLOR/RO_TEXTURE [cube], object_friction [cube], object_mass [cube] [0.5, 2.5].
+    # MO_COLOR/MO_TEXTURE [stick], RO_COLOR/RO_TEXTURE [cube], object_friction [cube], object_mass [cube] [0.5, 2.5],
+    # manip_obj_size [stick] scale_range [0.8, 1.1], recv_obj_size [cube] [0.5, 1.0].
     "reach_and_drag": Objects(mo_colour=("stick",), ro_colour=("cube",), mo_texture=("stick",), ro_texture=("cube",),
-                              physics=("cube",), mass=(0.5, 2.5)),
+                              physics=("cube",), mass=(0.5, 2.5), mo_size=("stick",), mo_scale=(0.8, 1.1),
+                              ro_size=("cube",), ro_scale=(0.5, 1.0)),
     # MO_COLOR [wine_bottle_visual], RO_COLOR/RO_TEXTURE [rack_bottom_visual, rack_top_visual] (one rack body
-    # here); no MO_TEXTURE, friction or mass entry.
+    # here); no MO_TEXTURE, friction or mass entry. manip_obj_size [wine_bottle] [0.85, 1.15],
+    # recv_obj_size [rack_bottom, rack_top] [0.85, 1.15], scale_same (one body here).
     "place_wine_at_rack_location": Objects(mo_colour=("wine_bottle",), ro_colour=("rack",), ro_texture=("rack",),
+                                           mo_size=("wine_bottle",), mo_scale=(0.85, 1.15),
+                                           ro_size=("rack",), ro_scale=(0.85, 1.15), ro_size_same=True,
                                            why_not=(("mo_texture", "COLOSSEUM disables it for this task"),)),
     # MO_COLOR and MO_TEXTURE [cup1..3]; no RO entry. The cups' colours are the task's variation
     # (RLBench's init_episode recolours them after COLOSSEUM's factor, which so changes nothing).
-    "stack_cups": Objects(mo_texture=("cup0", "cup1", "cup2"),
+    # manip_obj_size [cup1..3] [0.75, 1.25], scale_same.
+    "stack_cups": Objects(mo_texture=("cup0", "cup1", "cup2"), mo_size=("cup0", "cup1", "cup2"), mo_scale=(0.75, 1.25),
+                          mo_size_same=True,
                           why_not=(("mo_colour", "the cups' colours are the instruction's (the task recolours them after "
                                                  "COLOSSEUM's factor)"),)),
     # MO_COLOR [square_ring], RO_COLOR/RO_TEXTURE [pillar0..2]; no MO_TEXTURE. The spokes' colours are
     # the instruction's (the task recolours them), so RO colour changes the base they stand on.
+    # manip_obj_size [square_ring] [1.0, 1.5], recv_obj_size [pillar0..2] [0.85, 1.15], scale_same:
+    # the spokes, each about its foot on the base.
     "insert_onto_square_peg": Objects(mo_colour=("ring",), ro_colour=("peg_base_g",), ro_texture=("peg_base",),
+                                      mo_size=("ring",), mo_scale=(1.0, 1.5),
+                                      ro_size=("spoke0", "spoke1", "spoke2"), ro_scale=(0.85, 1.15), ro_size_same=True,
                                       why_not=(("mo_texture", "COLOSSEUM disables it for this task"),)),
     # COLOSSEUM's slide_block_to_target: MO_COLOR/MO_TEXTURE [block], object_friction [block],
-    # object_mass [block] [1.0, 15.0]. The targets' colours are the instruction's.
-    "slide_block_to_color_target": Objects(mo_colour=("block",), mo_texture=("block",), physics=("block",), mass=(1.0, 15.0)),
+    # object_mass [block] [1.0, 15.0]. The targets' colours are the instruction's. Its object_size
+    # entries are commented out.
+    "slide_block_to_color_target": Objects(mo_colour=("block",), mo_texture=("block",), physics=("block",), mass=(1.0, 15.0),
+                                           why_not=(("mo_size", "COLOSSEUM's config comments it out for this task"),)),
 }
 
 
@@ -144,7 +170,10 @@ class SceneFields(NamedTuple):
     geom_friction: jax.Array  # (ngeom, 3)
     body_mass: jax.Array  # (nbody,)
     body_inertia: jax.Array  # (nbody, 3)
-    geom_size: jax.Array  # (ngeom, 3): the distractors' drawn sizes (physics and render)
+    geom_size: jax.Array  # (ngeom, 3): the distractors' drawn sizes, the scaled objects' (physics and render)
+    geom_pos: jax.Array  # (ngeom, 3) in the body frame: the scaled objects' geoms moved with the scale
+    geom_rbound: jax.Array  # (ngeom,): bounding radii (MJX's broad phase under max_geom_pairs), scaled with them
+    geom_scale: jax.Array  # (ngeom,): the size factors' scale of each geom (1: unscaled), for the tasks to read
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,7 +203,7 @@ def default_fields(world: scene.World) -> SceneFields:
     """The world's own values: an episode with these renders and simulates as one without."""
     m = world.mjx_model
     return SceneFields(raycast.default_look(world), m.cam_pos, m.cam_quat, m.geom_friction, m.body_mass, m.body_inertia,
-                       m.geom_size)
+                       m.geom_size, m.geom_pos, m.geom_rbound, jnp.ones(m.ngeom, jnp.float32))
 
 
 def n_distractors(task: base.Task) -> int:
@@ -223,8 +252,6 @@ def _contact_geoms(world: scene.World, bodies: tuple[str, ...]) -> np.ndarray:
 
 def why_not(task: base.Task, factor: str) -> str | None:
     """None where `factor` applies to `task`, else why not (one phrase)."""
-    if factor in UNBUILT:
-        return "not built yet"
     if factor not in FACTOR_NAMES:
         raise BadInput(f"unknown perturbation factor {factor!r}; factors: {', '.join(FACTOR_NAMES + (ALL,))}")
     if factor in ("light_colour", "table_colour", "table_texture", "background_texture", "camera_pose", "distractor"):
@@ -237,6 +264,8 @@ def why_not(task: base.Task, factor: str) -> str | None:
         return reasons[factor]
     if factor in ("friction", "mass"):
         return None if objs.physics else "COLOSSEUM's config varies no object's friction or mass for this task"
+    if factor in ("mo_size", "ro_size") and getattr(objs, factor) and task.resize is None:
+        return f"task {task.name} cannot put scaled objects back at rest (Task.resize)"
     return None if getattr(objs, factor) else "COLOSSEUM's config names no such object for this task"
 
 
@@ -248,8 +277,7 @@ def parse(text: str, strength: float = 1.0) -> Setting:
         raise BadInput("--perturb: name at least one factor")
     for n in names:
         if n != ALL and n not in FACTOR_NAMES:
-            extra = " (not built yet)" if n in UNBUILT else ""
-            raise BadInput(f"--perturb: unknown factor {n!r}{extra}; factors: {', '.join(FACTOR_NAMES + (ALL,))}")
+            raise BadInput(f"--perturb: unknown factor {n!r}; factors: {', '.join(FACTOR_NAMES + (ALL,))}")
     if len(set(names)) != len(names):
         raise BadInput(f"--perturb: a factor is named twice in {text!r}")
     if not 0.0 <= float(strength) <= 1.0:
@@ -389,9 +417,10 @@ def mass(world, task, ep, key, s):
                                         body_inertia=f.body_inertia.at[ids].multiply(scale[:, None])))
 
 
-def _occupied(world: scene.World, ep, qpos) -> tuple[jax.Array, np.ndarray]:
-    """Where the task's objects are at reset: (xy (G, 2), bounding radius (G,)) of every geom
-    of a body outside the world body, the robot and the distractor slots (planes left out)."""
+def _occupied(world: scene.World, ep, qpos) -> tuple[jax.Array, jax.Array]:
+    """Where the task's objects are at reset, as the size factors left them: (xy (G, 2),
+    bounding radius (G,)) of every geom of a body outside the world body, the robot and the
+    distractor slots (planes left out)."""
     from mujoco import mjx
 
     mm = world.mj_model
@@ -399,14 +428,16 @@ def _occupied(world: scene.World, ep, qpos) -> tuple[jax.Array, np.ndarray]:
     slots = {b for b, _, _ in distractor_slots(world)}
     ids = np.asarray([g for g in range(mm.ngeom) if mm.geom_bodyid[g] != 0 and mm.body_rootid[mm.geom_bodyid[g]] != robot_root
                       and mm.geom_bodyid[g] not in slots and mm.geom_type[g] != 0], np.int32)  # 0: mjGEOM_PLANE
-    m = world.mjx_model.replace(body_pos=ep.body_pos)
+    f = ep.scene
+    m = world.mjx_model.replace(body_pos=ep.body_pos, geom_pos=f.geom_pos)  # the objects as the size factors left them
     d = mjx.kinematics(m, mjx.make_data(world.mjx_model, impl="jax").replace(qpos=qpos))
-    return d.geom_xpos[ids, :2], mm.geom_rbound[ids].astype(np.float32)
+    return d.geom_xpos[ids, :2], f.geom_rbound[ids]
 
 
 def distractor(world, task, ep, key, s, qpos):
     """COLOSSEUM's distractor_object: each of the task's distractors (its world's slots) with
-    probability s placed on the table clear of every object, with a drawn size and colour."""
+    probability s placed on the table clear of every object, with a drawn size and colour.
+    Returns (qpos, ep), qpos as it was given."""
     slots = distractor_slots(world)
     if len(slots) < n_distractors(task):
         raise ValueError(f"this world has {len(slots)} distractor slots, task {task.name} needs {n_distractors(task)}: "
@@ -440,34 +471,88 @@ def distractor(world, task, ep, key, s, qpos):
         # a parked slot blocks nothing: its footprint is moved far off the table
         placed_xy.append(jnp.where(on, xy, jnp.array([10.0, 10.0])))
         placed_r.append(jnp.where(on, radius, 0.0))
-    return ep._replace(body_pos=body_pos, geom_rgba=rgba, scene=f._replace(geom_size=size))
+    return qpos, ep._replace(body_pos=body_pos, geom_rgba=rgba, scene=f._replace(geom_size=size))
+
+
+def _sized(world: scene.World, names: tuple[str, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per entry of a size role, (geom ids, the points in their body's frame they scale about):
+    a body's every geom (collision ones included) about the body's origin; a named box geom
+    about its foot (the centre of its bottom face), so a spoke grows up from the base."""
+    mm = world.mj_model
+    out = []
+    for n in names:
+        b = world.body(n)
+        if b >= 0:
+            ids = np.flatnonzero(mm.geom_bodyid == b).astype(np.int32)
+            out.append((ids, np.zeros((len(ids), 3), np.float32)))
+            continue
+        g = world.geom(n)
+        if g < 0 or mm.geom_type[g] != 6:  # mjGEOM_BOX
+            raise KeyError(f"no body or box geom named {n!r} to scale")
+        foot = mm.geom_pos[g] - np.array([0.0, 0.0, mm.geom_size[g, 2]])  # geoms named here stand upright
+        out.append((np.asarray([g], np.int32), foot[None].astype(np.float32)))
+    return out
+
+
+def _size(world, task, ep, key, s, qpos, names, scale_range, same):
+    """COLOSSEUM's object_size: each entry (or all, `same`) scaled by k = 1 + s (u - 1),
+    u ~ U(scale_range): geom sizes, bounding radii and offsets from the scaling point times k
+    (masses kept), then the task puts its objects back at rest (`Task.resize`)."""
+    f = ep.scene
+    u = jax.random.uniform(key, (len(names),), minval=scale_range[0], maxval=scale_range[1])
+    u = jnp.broadcast_to(u[0], u.shape) if same else u
+    size, pos, rbound, gscale = f.geom_size, f.geom_pos, f.geom_rbound, f.geom_scale
+    for (ids, about), ui in zip(_sized(world, names), u):
+        k = _mix(1.0, ui, s)
+        size = size.at[ids].multiply(k)
+        pos = pos.at[ids].set(pos[ids] + (k - 1.0) * (pos[ids] - about))  # about + k (pos - about), exactly pos at k = 1
+        rbound = rbound.at[ids].multiply(k)
+        gscale = gscale.at[ids].multiply(k)
+    ep = ep._replace(scene=f._replace(geom_size=size, geom_pos=pos, geom_rbound=rbound, geom_scale=gscale))
+    return task.resize(world, qpos, ep)
+
+
+def mo_size(world, task, ep, key, s, qpos):
+    o = TASK_OBJECTS[task.name]
+    return _size(world, task, ep, key, s, qpos, o.mo_size, o.mo_scale, o.mo_size_same)
+
+
+def ro_size(world, task, ep, key, s, qpos):
+    o = TASK_OBJECTS[task.name]
+    return _size(world, task, ep, key, s, qpos, o.ro_size, o.ro_scale, o.ro_size_same)
 
 
 FACTORS = {n: globals()[n] for n in FACTOR_NAMES}
+# The factors that read where the objects are (qpos) and, the sizes, move them: (qpos, ep).
+_PLACING = ("distractor", "mo_size", "ro_size")
 
 
 def apply(world: scene.World, task: base.Task, ep: base.Episode, key: jax.Array, strengths: jax.Array,
-          qpos: jax.Array | None = None) -> base.Episode:
-    """`ep` under the factors' `strengths` (float32 [len(FACTOR_NAMES)], traced: one program
-    serves every setting; `Setting.strengths` makes them). One environment; key: the
+          qpos: jax.Array | None = None) -> tuple[base.Episode, jax.Array]:
+    """(`ep`, `qpos`) under the factors' `strengths` (float32 [len(FACTOR_NAMES)], traced: one
+    program serves every setting; `Setting.strengths` makes them). One environment; key: the
     episode's perturbation key; qpos: the episode's initial configuration (where the objects
-    are, which distractors keep clear of; default the world's home). world: `world(task)`'s,
-    with the distractor slots. The factors that apply to the task run in FACTOR_NAMES order,
-    each from fold_in(key, its index) at its strength (0: it returns its input exactly); the
-    others are not traced."""
+    are, which distractors keep clear of and the size factors put back at rest; default the
+    world's home). world: `world(task)`'s, with the distractor slots. The factors that apply to
+    the task run in RUN_ORDER, each from fold_in(key, its index in FACTOR_NAMES) at its
+    strength (0: it returns its input exactly); the others are not traced."""
     strengths = jnp.asarray(strengths, jnp.float32)
     if strengths.shape != (len(FACTOR_NAMES),):
         raise ValueError(f"strengths must be [{len(FACTOR_NAMES)}] (one a factor of FACTOR_NAMES), got {strengths.shape}")
     if ep.scene is None:
         ep = ep._replace(scene=default_fields(world))
     qpos = jnp.asarray(world.home_qpos) if qpos is None else qpos
-    for i, name in enumerate(FACTOR_NAMES):
+    for name in RUN_ORDER:
         if why_not(task, name) is None:
-            extra = (qpos,) if name == "distractor" else ()
-            ep = FACTORS[name](world, task, ep, jax.random.fold_in(key, i), strengths[i], *extra)
-    return ep
+            i = FACTOR_NAMES.index(name)
+            k = jax.random.fold_in(key, i)
+            if name in _PLACING:
+                qpos, ep = FACTORS[name](world, task, ep, k, strengths[i], qpos)
+            else:
+                ep = FACTORS[name](world, task, ep, k, strengths[i])
+    return ep, qpos
 
 
-__all__ = ["ALL", "DISTRACTORS", "FACTOR_NAMES", "NONE", "Objects", "PERTURB_SALT", "SceneFields", "Setting", "TASK_OBJECTS", "UNBUILT",
+__all__ = ["ALL", "DISTRACTORS", "FACTOR_NAMES", "NONE", "Objects", "PERTURB_SALT", "RUN_ORDER", "SceneFields", "Setting", "TASK_OBJECTS",
            "apply", "default_fields", "distractor_slots", "factors_of", "n_distractors", "parse", "table_settings", "why_not",
            "world"]

@@ -72,7 +72,7 @@ def env_model(world: scene.World, ep: base.Episode) -> mjx.Model:
     if f is None:
         return m
     return m.replace(cam_pos=f.cam_pos, cam_quat=f.cam_quat, geom_friction=f.geom_friction, body_mass=f.body_mass,
-                     body_inertia=f.body_inertia, geom_size=f.geom_size)
+                     body_inertia=f.body_inertia, geom_size=f.geom_size, geom_pos=f.geom_pos, geom_rbound=f.geom_rbound)
 
 
 def look(ep: base.Episode) -> raycast.Look | None:
@@ -95,7 +95,7 @@ def reset(world: scene.World, task: base.Task, key: jax.Array, variation: jax.Ar
     fold_in(key, DISPLACE_SALT)); None: none, and none traced."""
     qpos, ep = task.sample(world, key, variation)
     if strengths is not None:
-        ep = perturb.apply(world, task, ep, jax.random.fold_in(key, perturb.PERTURB_SALT), strengths, qpos)
+        ep, qpos = perturb.apply(world, task, ep, jax.random.fold_in(key, perturb.PERTURB_SALT), strengths, qpos)
     if displace is not None:
         ep = ep._replace(displace=displacelib.sample(world, task, jax.random.fold_in(key, displacelib.DISPLACE_SALT),
                                                      displace, qpos))

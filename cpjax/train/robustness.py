@@ -9,8 +9,7 @@ task, and "all" (every one that applies). Every setting plays the same episodes 
 variations of the evaluation's seeds, as `python -m cpjax.train.evaluate`), so a setting's
 drop against none is a paired difference; a factor's strengths are a per-episode input, so
 the settings x seeds x episodes of a task are one batch of one program. A factor that does not
-apply to a task is reported "n/a" with the reason, and COLOSSEUM's factors not built here
-(object size) "not built": none is silently left out.
+apply to a task is reported "n/a" with the reason: none is silently left out.
 
 Writes (atomically) OUT/robustness.json: per task and setting the success per seed, mean,
 population std and the drop (none's mean minus the setting's), and the reasons of the n/a
@@ -99,14 +98,13 @@ def robustness(params, cfg, tasks, episodes: int, seeds: int, factors=perturb.FA
 
 
 def columns(results: dict, factors=perturb.FACTOR_NAMES) -> list[str]:
-    """none, the factors, COLOSSEUM's factors not built here (marked so), all."""
-    return [NONE, *factors, *perturb.UNBUILT, perturb.ALL]
+    """none, the factors, all."""
+    return [NONE, *factors, perturb.ALL]
 
 
 def markdown(results: dict, factors=perturb.FACTOR_NAMES) -> str:
     """Tasks as rows, settings as columns: success "mean +- std (drop)" in percent, n/a where
-    a factor does not apply (the reasons under the table), "not built" for COLOSSEUM's
-    factors this code does not have yet (object size)."""
+    a factor does not apply (the reasons under the table)."""
     cols = columns(results, factors)
     lines = ["| task | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     notes = []
@@ -114,9 +112,7 @@ def markdown(results: dict, factors=perturb.FACTOR_NAMES) -> str:
         cells = []
         for c in cols:
             s = r["settings"].get(c)
-            if c in perturb.UNBUILT:
-                cells.append("not built")
-            elif s is None:
+            if s is None:
                 cells.append("n/a")
             elif c == NONE:
                 cells.append(f"{100 * s['mean']:.1f} +- {100 * s['std']:.1f}")
@@ -149,9 +145,7 @@ def heatmap(results: dict, factors=perturb.FACTOR_NAMES, cell: int = 64) -> np.n
         for j, c in enumerate(cols):
             x = left + j * cell
             s = results[name]["settings"].get(c)
-            if c in perturb.UNBUILT:
-                colour, text_ = (235, 235, 235), "-"
-            elif s is None:
+            if s is None:
                 colour, text_ = (200, 200, 200), "n/a"
             else:
                 v = s["mean"]

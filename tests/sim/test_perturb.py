@@ -30,7 +30,7 @@ def episode():
     return ep._replace(scene=perturb.default_fields(WORLD))
 
 
-_APPLY = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s))  # one program: the strengths are its input
+_APPLY = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s)[0])  # one program: the strengths are its input
 
 
 def apply(ep, key, factors, strength=1.0):
@@ -200,7 +200,7 @@ def test_distractors_stand_on_the_table_clear_of_the_objects(episode):
     assert len(slots) == perturb.n_distractors(TASK) == 2
     bodies, geoms = [b for b, _, _ in slots], [g for _, g, _ in slots]
     xy_obj, r_obj = perturb._occupied(WORLD, episode, qpos)
-    apply_q = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s, qpos))
+    apply_q = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s, qpos)[0])
     (x0, x1), (y0, y1) = perturb.base.WORKSPACE
     for k in KEYS:
         ep = apply_q(episode, k, perturb.Setting(("distractor",)).strengths(TASK))
@@ -229,13 +229,72 @@ def test_distractors_stand_on_the_table_clear_of_the_objects(episode):
         assert np.linalg.norm(pa - pb) - ra - rb > perturb.DISTRACTOR_CLEAR
 
 
+def test_size_factors_scale_the_named_objects_and_set_them_back_on_the_table(episode):
+    """mo_size scales the stick, ro_size the cube (COLOSSEUM's [0.8, 1.1] and [0.5, 1.0]):
+    every geom of the body by one factor in range, sizes, bounding radii and offsets from the
+    body's origin alike, and nothing else; the task sets the body back on the table (its
+    initial height: radius or half side times the scale), and strength 0.5 is half way."""
+    from cpjax.sim.tasks import reach_and_drag as rd
+
+    qpos, _ = jax.jit(lambda k: TASK.sample(WORLD, k, jnp.int32(3)))(jax.random.PRNGKey(7))
+    apply_q = jax.jit(lambda ep, k, s: perturb.apply(WORLD, TASK, ep, k, s, qpos))
+    objs = perturb.TASK_OBJECTS["reach_and_drag"]
+    adr = lambda b: int(WORLD.mj_model.jnt_qposadr[WORLD.mj_model.body_jntadr[WORLD.body(b)]])  # noqa: E731
+    for factor, body, (lo, hi), half in (("mo_size", "stick", objs.mo_scale, rd.STICK_R), ("ro_size", "cube", objs.ro_scale, rd.HALF)):
+        ids = sorted(geoms_of(body))
+        seen = []
+        for k in KEYS[:4]:
+            ep, q = apply_q(episode, k, perturb.Setting((factor,)).strengths(TASK))
+            ch = changed(ep, episode)
+            # the plan's record of where the body starts moves with it (Info.stick / Info.cube); the
+            # cube's geom sits at its body's origin, so its offset stays 0
+            assert set(ch) | {".scene.geom_pos"} == {".scene.geom_size", ".scene.geom_pos", ".scene.geom_rbound",
+                                                     ".scene.geom_scale", f".info.{body}"}, set(ch)
+            assert set(np.flatnonzero(ch[".scene.geom_scale"]).tolist()) == set(ids)
+            scale = np.asarray(ep.scene.geom_scale)[ids]
+            assert np.all(scale == scale[0]) and lo <= scale[0] <= hi
+            f0, f1 = episode.scene, ep.scene
+            np.testing.assert_allclose(np.asarray(f1.geom_size)[ids], scale[0] * np.asarray(f0.geom_size)[ids], rtol=1e-6)
+            np.testing.assert_allclose(np.asarray(f1.geom_pos)[ids], scale[0] * np.asarray(f0.geom_pos)[ids], rtol=1e-6, atol=1e-7)
+            np.testing.assert_allclose(np.asarray(f1.geom_rbound)[ids], scale[0] * np.asarray(f0.geom_rbound)[ids], rtol=1e-6)
+            z = float(q[adr(body) + 2])
+            np.testing.assert_allclose(z, perturb.scene.TABLE_Z + scale[0] * half, atol=1e-6)  # resting on the table
+            assert set(np.flatnonzero(np.asarray(q != qpos)).tolist()) <= {adr(body) + 2}  # only its height moved
+            seen.append(scale[0])
+        assert len(set(seen)) == len(seen)  # each key its own draw
+        ep_half, _ = apply_q(episode, KEYS[0], perturb.Setting((factor,), 0.5).strengths(TASK))
+        ep_full, _ = apply_q(episode, KEYS[0], perturb.Setting((factor,)).strengths(TASK))
+        np.testing.assert_allclose(np.asarray(ep_half.scene.geom_scale)[ids] - 1, 0.5 * (np.asarray(ep_full.scene.geom_scale)[ids] - 1),
+                                   rtol=1e-5)
+
+
+def test_scaled_objects_keep_the_task_solvable():
+    """The expert, reading the scales, still succeeds with both of insert_onto_square_peg's
+    objects resized (the ring up to 1.5 times, the spokes 0.85-1.15; the smallest task program
+    with both size factors): physics only, three episodes. benchmarks/perturb_expert.py runs
+    every task and factor over 20 episodes."""
+    from cpjax.sim import control
+    from cpjax.sim.config import SimConfig
+
+    task = get_task("insert_onto_square_peg")
+    world = perturb.world(task)
+    cfg = SimConfig(control=control.ControlConfig(record_every=0), render=False, record_wrist=False)
+    strengths = perturb.Setting(("mo_size", "ro_size")).strengths(task)
+    run = jax.jit(rollout.batched(lambda k, v: rollout.demo(world, task, k, v, cfg, strengths)))
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(3)])
+    d = run(keys, jnp.array([0, 7, 19], jnp.int32))
+    assert np.asarray(d.success).all() and not np.asarray(d.failed).any(), (np.asarray(d.success), np.asarray(d.reason))
+    scales = [np.asarray(jax.jit(lambda k: rollout.reset(world, task, k, jnp.int32(0), strengths).ep.scene.geom_scale)(k))
+              for k in keys]
+    ring, spoke = world.geom("ring_bar0"), world.geom("spoke0")
+    assert all(1.0 < s[ring] <= 1.5 and 0.85 <= s[spoke] <= 1.15 and s[spoke] != 1.0 for s in scales), scales
+
+
 def test_refusals_name_the_problem():
     with pytest.raises(BadInput, match="unknown factor 'mo_color'"):
         perturb.parse("mo_color")
-    with pytest.raises(BadInput, match="not built yet"):
-        perturb.parse("mo_size")
     with pytest.raises(ValueError, match="0 distractor slots, task reach_and_drag needs 2: build it with cpjax.sim.perturb.world"):
-        jax.eval_shape(lambda ep, s: perturb.apply(PLAIN, TASK, ep, KEYS[0], s), *_plain_episode(),
+        jax.eval_shape(lambda ep, s: perturb.apply(PLAIN, TASK, ep, KEYS[0], s)[0], *_plain_episode(),
                        perturb.Setting(("distractor",)).strengths(TASK))
     with pytest.raises(BadInput, match=r"strength must be in \[0, 1\]"):
         perturb.parse("camera_pose", 1.5)
@@ -248,7 +307,8 @@ def test_refusals_name_the_problem():
         perturb.factors_of(get_task("push_buttons"), perturb.parse("mo_colour"))
     # "all" is every factor that applies: on stack_cups no object colour, friction or mass.
     assert perturb.factors_of(cups, perturb.parse("all")) == (
-        "mo_texture", "light_colour", "table_colour", "table_texture", "background_texture", "camera_pose", "distractor")
+        "mo_texture", "light_colour", "table_colour", "table_texture", "background_texture", "camera_pose", "distractor",
+        "mo_size")
     assert perturb.factors_of(TASK, perturb.parse("all")) == perturb.FACTOR_NAMES
 
 
@@ -261,3 +321,6 @@ def test_every_named_object_exists_in_its_task():
             assert all(len(ids) for ids in perturb._geoms(world, getattr(objs, role))), (name, role)
         assert all(world.body(b) >= 0 for b in objs.physics), name
         assert (objs.mass is not None) == bool(objs.physics), name
+        for role in ("mo_size", "ro_size"):  # bodies or box geoms, on a task that can set them back at rest
+            assert all(len(ids) for ids, _ in perturb._sized(world, getattr(objs, role))), (name, role)
+            assert not getattr(objs, role) or get_task(name).resize is not None, (name, role)

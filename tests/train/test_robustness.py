@@ -16,8 +16,8 @@ def test_a_task_gets_none_each_factor_that_applies_and_all():
     rows, skipped = perturb.table_settings(get_task("stack_cups"))
     names = [n for n, _ in rows]
     assert names[0] == rb.NONE and names[-1] == perturb.ALL
-    assert "mo_colour" not in names and "mo_texture" in names and "distractor" in names
-    assert set(skipped) == {"mo_colour", "ro_colour", "ro_texture", "friction", "mass"}
+    assert "mo_colour" not in names and "mo_texture" in names and "distractor" in names and "mo_size" in names
+    assert set(skipped) == {"mo_colour", "ro_colour", "ro_texture", "friction", "mass", "ro_size"}
     assert "instruction" in skipped["mo_colour"]
     strengths = dict(rows)
     assert not strengths[rb.NONE].any()
@@ -45,7 +45,7 @@ def test_table_marks_what_does_not_apply():
                               "episodes": 25, "seeds": 3}}
     md = rb.markdown(results, ("mo_colour", "camera_pose"))
     row = [line for line in md.splitlines() if line.startswith("| stack_cups")][0]
-    assert row == "| stack_cups | 50.0 +- 10.0 | n/a | 20.0 +- 0.0 (-30.0) | not built | not built | n/a |", row
+    assert row == "| stack_cups | 50.0 +- 10.0 | n/a | 20.0 +- 0.0 (-30.0) | n/a |", row
     assert "- stack_cups, mo_colour: n/a, the cups' colours are the instruction's" in md
     img = rb.heatmap(results, ("mo_colour", "camera_pose"))
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
@@ -53,7 +53,7 @@ def test_table_marks_what_does_not_apply():
 
 @pytest.mark.parametrize("argv,needle", [
     (["--factors", "all"], "name factors"),
-    (["--factors", "mo_size"], "not built yet"),
+    (["--factors", "mo_color"], "unknown factor 'mo_color'"),
     (["--episodes", "0"], "--episodes"),
     (["--tasks", "no_such_task"], "no_such_task"),
 ])

@@ -10,6 +10,9 @@ with pure functions over one environment:
   success(world, d, ep)            -> bool
   replan(world, d, ep)             -> keyframe (9,): the expert from the true state (tasks
                                       with `displaceable` settings, `cpjax.sim.displace`)
+  resize(world, qpos, ep)          -> (qpos, ep): the objects back at rest after COLOSSEUM's
+                                      size factors scaled them (`cpjax.sim.perturb`; the
+                                      experts and success read `scale_of`)
   instruction(variation)           -> str, RLBench's template filled in (Python, static)
 
 `Episode` carries what differs between environments of one compiled world: per-env model
@@ -85,6 +88,11 @@ class Task:
     # such a task defines as a method (world, d, ep) -> keypose (9,). None: neither.
     displaceable: dict = {}
     replan = None
+    # COLOSSEUM's object-size factors (cpjax.sim.perturb.mo_size / ro_size) scale the geoms of
+    # the objects it names; `resize(world, qpos, ep) -> (qpos, ep)`, which such a task defines,
+    # puts them back at rest (a smaller cube's centre lower) and its plan where they now are.
+    # None: the size factors do not apply.
+    resize = None
 
     def objects_xml(self) -> str:
         raise NotImplementedError
@@ -189,6 +197,30 @@ def free_qpos(world: scene.World, qpos: jax.Array, body: str, pos, yaw=0.0) -> j
     adr = int(m.jnt_qposadr[jid])
     quat = geo.axis_angle_to_quat(jnp.array([0.0, 0.0, 1.0]), yaw)
     return qpos.at[adr:adr + 3].set(jnp.asarray(pos, jnp.float32)).at[adr + 3:adr + 7].set(quat)
+
+
+def free_z(world: scene.World, qpos: jax.Array, body: str, z) -> jax.Array:
+    """Set a free-jointed body's height in qpos (its x, y and orientation kept)."""
+    m = world.mj_model
+    adr = int(m.jnt_qposadr[m.body_jntadr[world.body(body)]])
+    return qpos.at[adr + 2].set(z)
+
+
+def scale_of(world: scene.World, ep: Episode, geom: str):
+    """The scale COLOSSEUM's size factors gave geom `geom` in this episode (`cpjax.sim.perturb`:
+    Episode.scene.geom_scale); the Python float 1.0 where the episode has no setting, so that
+    an unperturbed program traces nothing new."""
+    return 1.0 if ep.scene is None else ep.scene.geom_scale[world.geom(geom)]
+
+
+def grown(x, *parts):
+    """x + sum((s - 1) * p for (s, p) in parts): a length x whose parts p scale by s each. At
+    s = 1 it is x exactly, traced or not (x * s + ... would round differently from the
+    constant x), which keeps a size factor at strength 0 bit for bit the unperturbed episode."""
+    for s, p in parts:
+        if not (isinstance(s, float) and s == 1.0):  # no setting: nothing traced
+            x = x + (s - 1.0) * p
+    return x
 
 
 def free_pos(world: scene.World, d, body: str) -> jax.Array:

@@ -20,6 +20,11 @@ them).
 Success (as RLBench's ConditionSet of four proximity sensors around the target spoke, all
 detecting the ring): the ring's centre lies within SUCCESS_XY of the target spoke's axis and
 below the spoke's top (the ring encloses the spoke).
+
+COLOSSEUM's size factors scale the ring about its centre and the three spokes alike, each
+about its foot on the base (`cpjax.sim.perturb`); `resize` lays the ring back on the table, and
+the expert and success read both scales (the bar it grasps, the carry height over the spokes,
+the spokes' top).
 """
 
 from __future__ import annotations
@@ -55,10 +60,11 @@ class Info(NamedTuple):
     ring_yaw: jax.Array  # ()
 
 
-def bar_offset(yaw: jax.Array, side: jax.Array) -> jax.Array:
+def bar_offset(yaw: jax.Array, side: jax.Array, scale=1.0) -> jax.Array:
     """(3,) from the ring's centre to the centre of a bar along the hand's x with the hand at
-    top-down `yaw`: of the two such bars, the one on the hand's `side` (+1 or -1)."""
-    return side * RING_BAR * jnp.array([-jnp.sin(yaw), jnp.cos(yaw), 0.0])
+    top-down `yaw`: of the two such bars, the one on the hand's `side` (+1 or -1); scale: the
+    ring's (COLOSSEUM's size factor)."""
+    return side * (RING_BAR * scale) * jnp.array([-jnp.sin(yaw), jnp.cos(yaw), 0.0])
 
 
 class InsertOntoSquarePeg(base.Task):
@@ -120,16 +126,18 @@ class InsertOntoSquarePeg(base.Task):
         """Grasp a bar from above with the hand's yaw in [-45, 45) degrees, lift over the spokes,
         carry the ring over the target spoke turned square to it, lower, release."""
         info = ep.info
+        s_ring, s_spoke = base.scale_of(world, ep, "ring_bar0"), base.scale_of(world, ep, "spoke0")
+        carry_z = base.grown(CARRY_Z, (s_spoke, SPOKE_H), (s_ring, RING_HZ))
         yaw = base.grasp_yaw(info.ring_yaw)
         q0, q1 = base.top_down_quat(yaw), base.top_down_quat(0.0)  # yaw 0: square to the spokes
         # Of the two bars along the hand's x, the farther from the robot: top-down poses at the
         # table within 0.4 m of the robot's base are the executor's IK's weak spot.
         side = jnp.where(jnp.sin(yaw) > 0, -1.0, 1.0)
-        grasp = info.ring + bar_offset(yaw, side)
-        carry = jnp.array([0.0, 0.0, CARRY_Z - RING_HZ])
+        grasp = info.ring + bar_offset(yaw, side, s_ring)
+        carry = jnp.array([0.0, 0.0, base.grown(CARRY_Z - RING_HZ, (s_spoke, SPOKE_H))])  # the ring's bottom 3 cm over the spokes
         spoke = info.spokes[info.target]
-        rest = spoke + bar_offset(0.0, side) + jnp.array([0.0, 0.0, BASE_H + RING_HZ + DROP])
-        over = spoke + bar_offset(0.0, side) + jnp.array([0.0, 0.0, CARRY_Z])
+        rest = spoke + bar_offset(0.0, side, s_ring) + jnp.array([0.0, 0.0, base.grown(BASE_H + RING_HZ + DROP, (s_ring, RING_HZ))])
+        over = spoke + bar_offset(0.0, side, s_ring) + jnp.array([0.0, 0.0, carry_z])
         kfs = [base.keypose(grasp, q0, 0.0, 0.0),  # grasp a bar: approach from above, close
                base.keypose(grasp + carry, q0, 0.0, 1.0),  # lift above the spokes
                base.keypose(over, q1, 0.0, 1.0),  # over the target spoke, turned square to it
@@ -142,5 +150,12 @@ class InsertOntoSquarePeg(base.Task):
         ring = d.xpos[world.body("ring")]
         spoke = ep.info.spokes[ep.info.target]
         around = jnp.linalg.norm(ring[:2] - spoke[:2]) < SUCCESS_XY
-        low = ring[2] < spoke[2] + BASE_H + SPOKE_H
+        low = ring[2] < spoke[2] + BASE_H + base.grown(SPOKE_H, (base.scale_of(world, ep, "spoke0"), SPOKE_H))
         return around & low
+
+    def resize(self, world, qpos, ep):
+        """The ring back on the table at its scale (`base.Task.resize`; the spokes grow from
+        their feet on the base, which stays)."""
+        z = base.grown(scene.TABLE_Z + RING_HZ, (base.scale_of(world, ep, "ring_bar0"), RING_HZ))
+        info = ep.info._replace(ring=ep.info.ring.at[2].set(z))
+        return base.free_z(world, qpos, "ring", z), ep._replace(info=info)

@@ -26,6 +26,10 @@ stands BOTTLE_DY to the side of the rack with more room, at x in BOTTLE_X, at a 
 Success (as RLBench's DetectedCondition(wine_bottle, success_<location>) and NothingGrasped):
 the centre of the bottle's body lies in the named cradle (over its floor, between its walls,
 below the walls' top) and the gripper holds nothing.
+
+COLOSSEUM's size factors scale the bottle about its grasp point and the rack about its
+footprint's centre (`cpjax.sim.perturb`); `resize` stands the bottle back on the table, and the
+expert and success read both scales (the cradles' height, spacing and size, the bottle's).
 """
 
 from __future__ import annotations
@@ -168,15 +172,17 @@ class PlaceWineAtRackLocation(base.Task):
         (joint 7) inside its range.
         """
         info = ep.info
+        s_bottle, s_rack = base.scale_of(world, ep, "wine_body_c"), base.scale_of(world, ep, "rack_floor0")
         q_grasp = base.top_down_quat(base.grasp_yaw(info.yaw - GRASP_YAW_MID) + GRASP_YAW_MID)
         q_level = place_quat()
-        slot_y = info.rack[1] + jnp.asarray(SLOT_Y)[ep.variation]
+        slot_y = info.rack[1] + jnp.asarray(SLOT_Y)[ep.variation] * s_rack
         # The body box's centre rests BODY_HALF[0] above the cradle's centre along the floor's
         # normal; the grasp point lies -BODY_Z behind it along the bottle's (tilted) axis.
         normal = jnp.array([math.sin(TILT), 0.0, math.cos(TILT)])
         axis = jnp.array([math.cos(TILT), 0.0, -math.sin(TILT)])
-        centre = jnp.array([info.rack[0], slot_y, scene.TABLE_Z + FLOOR_Z]) + (BODY_HALF[0] + DROP) * normal
-        place = centre + BODY_Z * axis
+        floor = base.grown(scene.TABLE_Z + FLOOR_Z, (s_rack, FLOOR_Z))
+        centre = jnp.array([info.rack[0], slot_y, floor]) + base.grown(BODY_HALF[0] + DROP, (s_bottle, BODY_HALF[0])) * normal
+        place = centre + (BODY_Z * s_bottle) * axis
         above = place + jnp.array([0.0, 0.0, ABOVE])
         lifted = info.bottle.at[2].set(scene.TABLE_Z + LIFT_Z)
         turned = jnp.array([place[0] - BACK, slot_y, scene.TABLE_Z + TURN_Z])
@@ -190,11 +196,19 @@ class PlaceWineAtRackLocation(base.Task):
 
     def bottle_in_slots(self, world, d, ep) -> jax.Array:
         """(3,) bool: the bottle body's centre lies in each cradle, in LOCATIONS order."""
+        r = base.scale_of(world, ep, "rack_floor0")  # the rack's dimensions scale about its origin
         local = d.geom_xpos[world.geom("wine_body_c")] - ep.info.rack  # the rack keeps its yaw
-        dy = local[1] - jnp.asarray(SLOT_Y)
-        along = local[0] * math.cos(TILT) - (local[2] - FLOOR_Z) * math.sin(TILT)  # in the floor's frame
-        up = local[0] * math.sin(TILT) + (local[2] - FLOOR_Z) * math.cos(TILT)
-        return (jnp.abs(along) < SLOT_HX) & (jnp.abs(dy) < SLOT_HY) & (up > 0.0) & (up < WALL_H)
+        dy = local[1] - jnp.asarray(SLOT_Y) * r
+        along = local[0] * math.cos(TILT) - (local[2] - FLOOR_Z * r) * math.sin(TILT)  # in the floor's frame
+        up = local[0] * math.sin(TILT) + (local[2] - FLOOR_Z * r) * math.cos(TILT)
+        return (jnp.abs(along) < SLOT_HX * r) & (jnp.abs(dy) < SLOT_HY * r) & (up > 0.0) & (up < WALL_H * r)
+
+    def resize(self, world, qpos, ep):
+        """The bottle back on the table at its scale (`base.Task.resize`; the rack stands on its
+        origin, which its scale keeps on the table)."""
+        z = base.grown(scene.TABLE_Z - BOTTOM, (base.scale_of(world, ep, "wine_body_c"), -BOTTOM))
+        info = ep.info._replace(bottle=ep.info.bottle.at[2].set(z))
+        return base.free_z(world, qpos, "wine_bottle", z), ep._replace(info=info)
 
     def success(self, world, d, ep):
         nothing_grasped = ~jnp.any(d.eq_active[world.weld_ids])

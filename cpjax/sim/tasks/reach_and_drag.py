@@ -28,6 +28,10 @@ world y (either way), so that it never reaches the cube's cells.
 Success (RLBench: DetectedCondition(cube, success0), the proximity sensor over the target):
 the cube's centre lies over the instructed target (within SUCCESS_HALF of its centre along
 x and y, targets being axis-aligned squares).
+
+COLOSSEUM's size factors scale the stick about its grasp point and the cube about its centre
+(`cpjax.sim.perturb`); `resize` sets them back on the table and the expert reads both scales
+(the drag height, how far behind the cube it comes down, where along the stick it meets it).
 """
 
 from __future__ import annotations
@@ -159,11 +163,14 @@ class ReachAndDrag(base.Task):
         along the stick the cube is met in each leg, and which grasp yaw holds the stick.
         """
         info = ep.info
+        s_stick, s_cube = base.scale_of(world, ep, "stick_g"), base.scale_of(world, ep, "cube_g")
+        behind = base.grown(BEHIND, (s_cube, HALF), (s_stick, STICK_R))
+        meet = base.grown(HALF + STICK_R, (s_cube, HALF), (s_stick, STICK_R))  # cube centre to stick axis at contact
         c0 = info.cube[:2]
         yaw = info.cube_yaw
         e = jnp.array([[jnp.cos(yaw), jnp.sin(yaw)], [-jnp.sin(yaw), jnp.cos(yaw)]])  # [2, 2] face normals
         proj = e @ (info.targets[0, :2] - c0)  # offsets along them
-        sgrid = jnp.asarray(CONTACT_S)
+        sgrid = jnp.asarray(CONTACT_S) * s_stick
 
         def leg(c, axis_i):
             """Every candidate of a leg pushing c along normal axis_i: [2 sides, 3 s] of
@@ -172,8 +179,8 @@ class ReachAndDrag(base.Task):
             u = e[axis_i] * jnp.where(length < 0, -1.0, 1.0)  # push direction
             perp = jnp.array([-u[1], u[0]])
             axes = jnp.stack([perp, -perp])  # [2, 2]
-            cs = c - BEHIND * u
-            ce = c + e[axis_i] * length - (HALF + STICK_R) * u
+            cs = c - behind * u
+            ce = c + e[axis_i] * length - meet * u
             start = cs[None, None] - sgrid[None, :, None] * axes[:, None]  # [2, 3, 2]
             end = ce[None, None] - sgrid[None, :, None] * axes[:, None]
             ang = jnp.broadcast_to(jnp.arctan2(axes[:, 1], axes[:, 0])[:, None], (2, 3))
@@ -202,7 +209,7 @@ class ReachAndDrag(base.Task):
         # The reach box is a rough guide; check the drag's four poses with the executor's IK.
         rb = robot.robot_of(world.mjx_model)
         home = jnp.asarray(robot.Q_HOME)
-        z = scene.TABLE_Z + STICK_Z
+        z = base.grown(scene.TABLE_Z + STICK_Z, (s_stick, STICK_R))
 
         def unreachable(p, h):
             good = ik.ik_best(rb, jnp.append(p, z), base.top_down_quat(h), home, control.ControlConfig())[3]
@@ -232,6 +239,14 @@ class ReachAndDrag(base.Task):
         kfs.append(base.keypose(at(e2, LIFT), q2, 0.0, 1.0))  # lift the stick clear
         n = jnp.int32(self.max_keyframes)
         return base.pad_keyframes(kfs, n, self.max_keyframes), n
+
+    def resize(self, world, qpos, ep):
+        """The stick and the cube back on the table at their scales (`base.Task.resize`)."""
+        info = ep.info
+        stick = info.stick.at[2].set(base.grown(scene.TABLE_Z + STICK_R, (base.scale_of(world, ep, "stick_g"), STICK_R)))
+        cube = info.cube.at[2].set(base.grown(scene.TABLE_Z + HALF, (base.scale_of(world, ep, "cube_g"), HALF)))
+        qpos = base.free_z(world, base.free_z(world, qpos, "stick", stick[2]), "cube", cube[2])
+        return qpos, ep._replace(info=info._replace(stick=stick, cube=cube))
 
     def success(self, world, d, ep):
         cube = d.xpos[world.body("cube")]

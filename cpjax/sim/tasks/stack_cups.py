@@ -28,6 +28,10 @@ Success (RLBench: DetectedCondition(cup1, success) and DetectedCondition(cup3, s
 proximity sensor inside the target cup, and NothingGrasped): both other cups' bottom centres
 lie within SUCCESS_XY of the target's axis and between SUCCESS_Z_MIN and CUP_H above the
 target's bottom (inside it, at any nesting depth), and nothing is held.
+
+COLOSSEUM's size factor scales the three cups alike, each about its grasp point
+(`cpjax.sim.perturb`); `resize` stands them back on their bottoms, and the expert and success
+read the scale (the grasp point's offset, the nesting lift, the cup's height).
 """
 
 from __future__ import annotations
@@ -131,12 +135,13 @@ class StackCups(base.Task):
         lift height, lower it into the stack (from above, through the executor's pre-pose),
         release, retreat up."""
         bottom = ep.info.bottom
+        c = base.scale_of(world, ep, "cup0_base")
         q = base.top_down_quat(math.pi / 2)  # fingers close along the world x, across the wall
-        grasp = jnp.asarray(GRASP_FROM_BOTTOM)
+        grasp = jnp.asarray(GRASP_FROM_BOTTOM) * c
         kfs = []
         for k in range(1, N_CUPS):
             p = bottom[k] + grasp
-            place = bottom[0] + grasp + jnp.array([0.0, 0.0, k * NEST_DZ + DROP])
+            place = bottom[0] + grasp + jnp.array([0.0, 0.0, base.grown(k * NEST_DZ + DROP, (c, k * NEST_DZ))])
             kfs += [
                 base.keypose(p, q, 0.0, 0.0),  # grasp from above, close
                 base.keypose(jnp.array([p[0], p[1], scene.TABLE_Z + LIFT_Z]), q, 0.0, 1.0),  # lift
@@ -147,14 +152,24 @@ class StackCups(base.Task):
         n = jnp.int32(self.max_keyframes)
         return base.pad_keyframes(kfs, n, self.max_keyframes), n
 
-    def bottoms(self, world, d) -> jax.Array:
-        """(3, 3) the cups' bottom centres now (the grasp-point offset turned with the cup)."""
+    def bottoms(self, world, d, ep) -> jax.Array:
+        """(3, 3) the cups' bottom centres now (the grasp-point offset, at the cups' scale,
+        turned with the cup)."""
         ids = np.array([world.body(f"cup{i}") for i in range(N_CUPS)])
-        return d.xpos[ids] - jnp.einsum("nij,j->ni", d.xmat[ids], jnp.asarray(GRASP_FROM_BOTTOM))
+        grasp = jnp.asarray(GRASP_FROM_BOTTOM) * base.scale_of(world, ep, "cup0_base")
+        return d.xpos[ids] - jnp.einsum("nij,j->ni", d.xmat[ids], grasp)
+
+    def resize(self, world, qpos, ep):
+        """The cups back on their bottoms at their scale (`base.Task.resize`)."""
+        grasp = jnp.asarray(GRASP_FROM_BOTTOM) * base.scale_of(world, ep, "cup0_base")
+        for i in range(N_CUPS):
+            qpos = base.free_qpos(world, qpos, f"cup{i}", ep.info.bottom[i] + grasp)
+        return qpos, ep
 
     def success(self, world, d, ep):
-        b = self.bottoms(world, d)
+        b = self.bottoms(world, d, ep)
         rel = b[1:] - b[0]
-        inside = (jnp.linalg.norm(rel[:, :2], axis=-1) < SUCCESS_XY) & (rel[:, 2] > SUCCESS_Z_MIN) & (rel[:, 2] < CUP_H)
+        cup_h = CUP_H * base.scale_of(world, ep, "cup0_base")
+        inside = (jnp.linalg.norm(rel[:, :2], axis=-1) < SUCCESS_XY) & (rel[:, 2] > SUCCESS_Z_MIN) & (rel[:, 2] < cup_h)
         nothing_held = ~jnp.any(d.eq_active[np.asarray(world.weld_ids)])
         return jnp.all(inside) & nothing_held
