@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import mujoco
 from mujoco import mjx
 
@@ -50,16 +51,30 @@ def grasp_candidate(d: mjx.Data, rb: Robot) -> jax.Array:
     """Index (into rb.graspable) of the object between the fingers, -1 if none.
 
     "Between the fingers" is a box in the hand frame around the finger pads:
-    |x| < 3 cm, |y| < 4.5 cm, z within 3.5 cm of the tool centre point.
+    |x| < 3 cm, |y| < 4.5 cm, z within 3.5 cm of the tool centre point. An object is there
+    when its body's origin is (the nearest such object), or else, where no origin is, when the
+    centre of one of its collision geoms is (an object held by a part far from its origin: a
+    ring of COLOSSEUM's larger sizes by one bar, `cpjax.sim.perturb`'s mo_size).
     """
     if not len(rb.graspable):
         return jnp.int32(-1)
-    local = (d.xpos[rb.graspable] - d.xpos[rb.hand_body]) @ d.xmat[rb.hand_body]  # [G, 3]
-    inside = (jnp.abs(local[:, 0]) < 0.03) & (jnp.abs(local[:, 1]) < 0.045) & (
-        jnp.abs(local[:, 2] - robot.TCP_D) < 0.035)
-    dist = jnp.linalg.norm(local - jnp.array([0.0, 0.0, robot.TCP_D]), axis=-1)
-    i = jnp.argmin(jnp.where(inside, dist, jnp.inf))
-    return jnp.where(jnp.any(inside), i, -1).astype(jnp.int32)
+
+    def nearest(points):  # [G, ..., 3] world points -> (any inside (G,), distance (G,))
+        local = (points - d.xpos[rb.hand_body]) @ d.xmat[rb.hand_body]
+        inside = (jnp.abs(local[..., 0]) < 0.03) & (jnp.abs(local[..., 1]) < 0.045) & (
+            jnp.abs(local[..., 2] - robot.TCP_D) < 0.035)
+        dist = jnp.where(inside, jnp.linalg.norm(local - jnp.array([0.0, 0.0, robot.TCP_D]), axis=-1), jnp.inf)
+        return inside, dist
+
+    inside, dist = nearest(d.xpos[rb.graspable])  # [G]
+    i = jnp.argmin(dist)
+    origin = jnp.where(jnp.any(inside), i, -1).astype(jnp.int32)
+    if not rb.grasp_geoms.shape[1]:
+        return origin
+    _, g_dist = nearest(d.geom_xpos[np.maximum(rb.grasp_geoms, 0)])  # [G, K]
+    g_dist = jnp.min(jnp.where(rb.grasp_geoms >= 0, g_dist, jnp.inf), axis=1)
+    part = jnp.where(jnp.any(jnp.isfinite(g_dist)), jnp.argmin(g_dist), -1).astype(jnp.int32)
+    return jnp.where(origin >= 0, origin, part)
 
 
 def attached(d: mjx.Data, rb: Robot) -> jax.Array:

@@ -217,6 +217,9 @@ class Robot(NamedTuple):
     graspable: np.ndarray
     weld_ids: np.ndarray
     base_pos: np.ndarray
+    # (G, K): each graspable body's collision geoms, padded with -1 (grasp.grasp_candidate's
+    # fallback, for an object held by a part far from its origin)
+    grasp_geoms: np.ndarray
 
 
 def robot_of(m: mjx.Model) -> Robot:
@@ -228,14 +231,22 @@ def robot_of(m: mjx.Model) -> Robot:
     jnt = ids(mujoco.mjtObj.mjOBJ_JOINT, [f"joint{i + 1}" for i in range(N_ARM)])
     fng = ids(mujoco.mjtObj.mjOBJ_JOINT, ["finger_left", "finger_right"])
     welds = [i for i in range(m.neq) if (mjx.id2name(m, mujoco.mjtObj.mjOBJ_EQUALITY, i) or "").startswith("grasp_")]
+    graspable = np.asarray(m.eq_obj2id)[welds].astype(np.int32)
+    body, con = np.asarray(m.geom_bodyid), (np.asarray(m.geom_contype) != 0) | (np.asarray(m.geom_conaffinity) != 0)
+    geoms = [np.flatnonzero((body == b) & con) for b in graspable]
+    k = max([len(g) for g in geoms], default=0)
+    grasp_geoms = np.full((len(graspable), k), -1, np.int32)
+    for i, g in enumerate(geoms):
+        grasp_geoms[i, :len(g)] = g
     return Robot(
         arm_qadr=np.asarray(m.jnt_qposadr)[jnt].astype(np.int32),
         arm_dofadr=np.asarray(m.jnt_dofadr)[jnt].astype(np.int32),
         finger_qadr=np.asarray(m.jnt_qposadr)[fng].astype(np.int32),
         hand_body=mjx.name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand"),
-        graspable=np.asarray(m.eq_obj2id)[welds].astype(np.int32),
+        graspable=graspable,
         weld_ids=np.asarray(welds, np.int32),
         base_pos=np.asarray(BASE_POS, np.float32),
+        grasp_geoms=grasp_geoms,
     )
 
 

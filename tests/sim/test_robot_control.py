@@ -148,3 +148,47 @@ def test_chunked_substeps_are_the_flat_scans_physics(world, exec_fn, d0, monkeyp
     flat, _ = jax.jit(lambda d, k: control.execute(world.mjx_model, d, k, robot.robot_of(world.mjx_model)))(d0, kp)
     for name, atol in (("qpos", 1e-5), ("qvel", 1e-3), ("ctrl", 1e-5)):
         np.testing.assert_allclose(getattr(chunked, name), getattr(flat, name), rtol=0, atol=atol)
+
+
+def test_grasp_candidate_takes_an_origin_first_then_a_part():
+    """An object is between the fingers when its origin is in the finger box; where no origin
+    is, when one of its collision geoms' centres is: a bar 6 cm from its body's origin (a
+    resized ring's, held by one bar) is grasped, but an origin in the box wins over a part."""
+    from cpjax.sim import grasp
+
+    bar = (f'<body name="ring" pos="0.2 0.2 {scene.TABLE_Z + 0.01}"><freejoint/>'
+           f'<geom type="box" pos="0 0.06 0" size="0.04 0.006 0.01" mass="0.05" {scene.OBJECT_CONTACT}/></body>')
+    w = scene.build_world(BLOCK + bar, ["block", "ring"])
+    m = w.mj_model
+    rb = robot.robot_of(w.mjx_model)
+    d = mujoco.MjData(m)
+    d.qpos[:] = w.home_qpos
+    mujoco.mj_forward(m, d)
+    tcp, hand = d.site_xpos[w.tcp_site].copy(), d.xmat[w.hand_body].reshape(3, 3).copy()
+
+    def put(body, pos):
+        adr = m.jnt_qposadr[m.body_jntadr[w.body(body)]]
+        d.qpos[adr:adr + 3] = pos
+        d.qpos[adr + 3:adr + 7] = geo_quat(hand)
+
+    pick = jax.jit(lambda dx: grasp.grasp_candidate(dx, rb))
+
+    def candidate():
+        mujoco.mj_forward(m, d)
+        return int(pick(mjx.put_data(m, d, impl="jax")))
+
+    far = np.array([0.3, -0.2, scene.TABLE_Z + 0.05])
+    put("block", far)
+    put("ring", tcp - hand @ np.array([0.0, 0.06, 0.0]))  # its bar at the fingers, its origin 6 cm off
+    assert candidate() == 1
+    put("block", tcp + hand @ np.array([0.0, 0.04, 0.0]))  # the block's origin in the box, 4 cm off
+    assert candidate() == 0
+    put("ring", far + np.array([0.0, 0.2, 0.0]))
+    put("block", far)
+    assert candidate() == -1
+
+
+def geo_quat(mat):
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, mat.reshape(-1))
+    return q
