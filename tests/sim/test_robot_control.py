@@ -169,7 +169,7 @@ def test_grasp_candidate_takes_an_origin_first_then_a_part():
     def put(body, pos):
         adr = m.jnt_qposadr[m.body_jntadr[w.body(body)]]
         d.qpos[adr:adr + 3] = pos
-        d.qpos[adr + 3:adr + 7] = geo_quat(hand)
+        d.qpos[adr + 3:adr + 7] = np.asarray(geo.mat_to_quat(jnp.asarray(hand)))
 
     pick = jax.jit(lambda dx: grasp.grasp_candidate(dx, rb))
 
@@ -186,9 +186,3 @@ def test_grasp_candidate_takes_an_origin_first_then_a_part():
     put("ring", far + np.array([0.0, 0.2, 0.0]))
     put("block", far)
     assert candidate() == -1
-
-
-def geo_quat(mat):
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, mat.reshape(-1))
-    return q
